@@ -1,0 +1,36 @@
+# affordvla: `make demo` runs the main job, `make test` the tests; both set up .venv first.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+export HF_HUB_OFFLINE := 1
+export TRANSFORMERS_OFFLINE := 1
+export WANDB_MODE ?= offline
+export TOKENIZERS_PARALLELISM := false
+
+.PHONY: setup test test-all demo bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml requirements/lock.txt
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -r requirements/lock.txt
+	$(PY) -m pip install --quiet --no-deps -e .
+	$(PY) -c "import affordvla, torch, transformers, lightning; print('affordvla', affordvla.__version__, '| torch', torch.__version__, '| transformers', transformers.__version__)"
+	touch $(STAMP)
+
+test: setup
+	$(PY) -m pytest -q -m "not slow"
+
+test-all: setup
+	$(PY) -m pytest -q
+
+demo: setup
+	$(PY) -m affordvla.fit experiment=synthetic_afford_vla
+
+bench: setup
+	$(PY) benchmarks/bench_step_latency.py
+
+clean:
+	rm -rf $(VENV) runs outputs .pytest_cache

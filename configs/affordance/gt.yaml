@@ -1,0 +1,2 @@
+# Oracle: ground-truth masks condition the action head, at training and inference.
+source: gt

@@ -1,0 +1,2 @@
+# The paper: predicted logits G_t -> mask pooling -> r_t appended to H_t.
+source: internal

@@ -1,0 +1,7 @@
+# Pool with the model's own predicted logits from step 0.
+name: one_stage_pred
+stages:
+  - name: main
+    pool_with: predicted
+    act_loss_weight: 1.0
+    aff_loss_weight: 0.5

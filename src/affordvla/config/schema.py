@@ -1,0 +1,245 @@
+"""Typed (structured) configuration: one dataclass per config group, composed by Hydra.
+
+Every YAML under ``configs/`` merges into these dataclasses in struct mode, so an unknown key or a
+value of the wrong type fails at composition time, naming the key. Choices among registered
+components (pooling strategy, affordance source, ...) are checked in :mod:`affordvla.config.validate`
+before any model is built.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import List, Optional
+
+
+@dataclass
+class LoraConfig:
+    enabled: bool = False
+    r: int = 16
+    alpha: int = 32
+    dropout: float = 0.05
+    target_modules: List[str] = field(default_factory=lambda: ["q_proj", "v_proj"])
+
+
+@dataclass
+class ImageConfig:
+    """Qwen-VL image input. Paper: 224 px upsized by smart-resize to 256 -> 16x16 patches."""
+
+    resize_to: List[int] = field(default_factory=lambda: [256, 256])
+    mean: List[float] = field(default_factory=lambda: [0.5, 0.5, 0.5])
+    std: List[float] = field(default_factory=lambda: [0.5, 0.5, 0.5])
+
+
+@dataclass
+class BackboneConfig:
+    """Qwen3-VL. ``pretrained_path`` (a local folder) overrides the architecture fields."""
+
+    preset: str = "tiny"
+    pretrained_path: Optional[str] = None
+    allow_random_init: bool = True
+    tokenizer_vocab_size: int = 512
+    text_hidden_size: int = 64
+    text_intermediate_size: int = 128
+    text_layers: int = 2
+    text_heads: int = 4
+    text_kv_heads: int = 2
+    text_head_dim: int = 16
+    mrope_section: List[int] = field(default_factory=lambda: [4, 2, 2])
+    rope_theta: float = 10000.0
+    max_position_embeddings: int = 4096
+    tie_word_embeddings: bool = True
+    vision_depth: int = 2
+    vision_hidden_size: int = 32
+    vision_intermediate_size: int = 64
+    vision_heads: int = 4
+    patch_size: int = 16
+    spatial_merge_size: int = 2
+    temporal_patch_size: int = 2
+    num_position_embeddings: int = 64
+    deepstack_visual_indexes: List[int] = field(default_factory=lambda: [1])
+    image: ImageConfig = field(default_factory=ImageConfig)
+    attn_implementation: str = "sdpa"
+    dtype: str = "float32"
+    gradient_checkpointing: bool = False
+    freeze_vision_encoder: bool = False
+    lora: LoraConfig = field(default_factory=LoraConfig)
+
+
+@dataclass
+class AffordanceHeadConfig:
+    """The two-way query-patch decoder D_aff and the <AFF> queries (K per view)."""
+
+    num_queries: int = 4
+    dim: int = 256
+    num_layers: int = 2
+    num_heads: int = 8
+    mlp_dim: int = 1024
+
+
+@dataclass
+class PoolingConfig:
+    """Mask pooling: ``hard`` (region), ``soft`` (dense), ``topk_st`` (sparse top-k straight-through)."""
+
+    name: str = "topk_st"
+    k: int = 16
+    tau: float = 1.0
+    threshold: float = 0.5
+    normalization: str = "sigmoid"
+
+
+@dataclass
+class AffordanceConfig:
+    """Where the affordance that conditions the action head comes from.
+
+    ``none``: no <AFF> tokens, no head. ``implicit``: head trained by the mask loss, embedding not
+    given to the action head. ``internal``: predicted logits -> pooling. ``external``: masks from an
+    external segmenter (``mask_key`` in the batch) condition the action head. ``gt``: oracle masks.
+    """
+
+    source: str = "internal"
+    mask_key: str = "external_masks"
+
+
+@dataclass
+class StageConfig:
+    """One training stage. Length: ``steps`` or ``fraction`` of trainer.max_steps; a last stage with
+    neither runs to the end. ``pool_with``: ``gt`` or ``predicted``. ``freeze``: parts not trained."""
+
+    name: str = "main"
+    steps: Optional[int] = None
+    fraction: Optional[float] = None
+    pool_with: str = "predicted"
+    freeze: List[str] = field(default_factory=list)
+    act_loss_weight: float = 1.0
+    aff_loss_weight: float = 0.5
+
+
+@dataclass
+class ScheduleConfig:
+    name: str = "two_stage"
+    stages: List[StageConfig] = field(default_factory=lambda: [StageConfig()])
+
+
+@dataclass
+class ActionHeadConfig:
+    """GR00T-style flow-matching DiT (paper: DiT-B, 16 layers). Chunk H and action dim D."""
+
+    chunk_size: int = 8
+    action_dim: int = 7
+    state_dim: int = 8
+    hidden_dim: int = 768
+    num_layers: int = 16
+    num_heads: int = 12
+    output_dim: int = 1024
+    num_future_tokens: int = 32
+    num_inference_steps: int = 4
+    repeated_diffusion_steps: int = 4
+    noise_beta_alpha: float = 1.5
+    noise_beta_beta: float = 1.0
+    noise_s: float = 0.999
+    num_timestep_buckets: int = 1000
+    dropout: float = 0.0
+
+
+@dataclass
+class NormalizationConfig:
+    """Per-key normalisation: ``min_max`` (to [-1, 1]), ``mean_std``, ``identity``.
+    ``*_identity_dims``: dims kept raw (reference: the gripper, last action dim)."""
+
+    action: str = "min_max"
+    state: str = "min_max"
+    action_identity_dims: List[int] = field(default_factory=lambda: [-1])
+    state_identity_dims: List[int] = field(default_factory=list)
+
+
+@dataclass
+class DataConfig:
+    name: str = "synthetic"
+    views: List[str] = field(default_factory=lambda: ["primary", "wrist"])
+    image_size: int = 128
+    num_train_samples: int = 512
+    num_val_samples: int = 64
+    num_objects: int = 3
+    episode_end_prob: float = 0.1
+    #: mask keys the data provides (subset of what the dataset can give; [] = no masks)
+    mask_keys: List[str] = field(default_factory=lambda: ["masks", "external_masks"])
+    batch_size: int = 8
+    val_batch_size: int = 16
+    num_workers: int = 0
+    seed: int = 0
+    stats_samples: int = 512
+    normalization: NormalizationConfig = field(default_factory=NormalizationConfig)
+
+
+@dataclass
+class OptimConfig:
+    """AdamW with three LR groups (paper: VLM 1e-5, action head 1e-4, rest 2.5e-5), cosine to
+    ``min_lr`` after a linear warmup, restarted at each stage. Warmup: ``warmup_steps`` or
+    ``warmup_ratio`` of each stage."""
+
+    lr_vlm: float = 1.0e-5
+    lr_action_head: float = 1.0e-4
+    lr_rest: float = 2.5e-5
+    min_lr: float = 1.0e-6
+    betas: List[float] = field(default_factory=lambda: [0.9, 0.95])
+    eps: float = 1.0e-8
+    weight_decay: float = 1.0e-8
+    warmup_steps: Optional[int] = None
+    warmup_ratio: Optional[float] = 0.05
+
+
+@dataclass
+class TrainerConfig:
+    accelerator: str = "cpu"
+    devices: int = 1
+    num_nodes: int = 1
+    strategy: str = "auto"
+    precision: str = "32-true"
+    max_steps: int = 200
+    fast_dev_run: int = 0
+    log_every_n_steps: int = 5
+    val_check_interval: Optional[int] = None
+    limit_val_batches: float = 1.0
+    num_sanity_val_steps: int = 0
+    accumulate_grad_batches: int = 1
+    gradient_clip_val: float = 1.0
+    deterministic: bool = False
+    enable_progress_bar: bool = True
+    benchmark: bool = False
+
+
+@dataclass
+class LoggerConfig:
+    """``csv``, ``tensorboard``, ``wandb`` (offline unless ``offline: false``) or ``none``."""
+
+    name: str = "csv"
+    project: str = "affordvla"
+    offline: bool = True
+    tags: List[str] = field(default_factory=list)
+
+
+@dataclass
+class CallbacksConfig:
+    checkpoint_every_n_steps: Optional[int] = None
+    save_last: bool = True
+    save_top_k: int = -1
+    lr_monitor: bool = True
+
+
+@dataclass
+class FitConfig:
+    name: str = "affordvla"
+    seed: int = 0
+    run_dir: str = "runs/default"
+    ckpt_path: Optional[str] = None
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    affordance_head: AffordanceHeadConfig = field(default_factory=AffordanceHeadConfig)
+    pooling: PoolingConfig = field(default_factory=PoolingConfig)
+    affordance: AffordanceConfig = field(default_factory=AffordanceConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    action_head: ActionHeadConfig = field(default_factory=ActionHeadConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    callbacks: CallbacksConfig = field(default_factory=CallbacksConfig)

@@ -1,0 +1,128 @@
+"""Cross-field checks run on the composed config before any model or data is built.
+
+Each failure names the config key, the offending value and what would fix it.
+"""
+
+from __future__ import annotations
+
+from omegaconf import DictConfig
+
+from affordvla.data.datamodule import DATASETS
+from affordvla.models.affordance_source import AFFORDANCE_SOURCES
+from affordvla.models.pooling import POOLING
+from affordvla.models.vision_input import VisionInputSpec
+from affordvla.training.schedule import TrainingSchedule
+
+DTYPES = ("float32", "bfloat16", "float16")
+ATTN = ("eager", "sdpa", "flash_attention_2")
+LOGGERS = ("csv", "tensorboard", "wandb", "none")
+
+
+class ConfigError(ValueError):
+    """An inconsistent or invalid configuration."""
+
+
+def _choice(key: str, value: str, valid) -> None:
+    if value not in valid:
+        raise ConfigError(f"{key}={value!r} is not a valid choice; valid choices: {', '.join(valid)}")
+
+
+def vision_spec(cfg: DictConfig) -> VisionInputSpec:
+    bb = cfg.backbone
+    try:
+        return VisionInputSpec(
+            resize_to=tuple(bb.image.resize_to),
+            patch_size=bb.patch_size,
+            merge_size=bb.spatial_merge_size,
+            temporal_patch_size=bb.temporal_patch_size,
+            image_mean=tuple(bb.image.mean),
+            image_std=tuple(bb.image.std),
+        )
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def validate(cfg: DictConfig) -> TrainingSchedule:
+    """Raise :class:`ConfigError` on the first problem; returns the resolved schedule."""
+    _choice("pooling.name", cfg.pooling.name, POOLING.names())
+    _choice("affordance.source", cfg.affordance.source, AFFORDANCE_SOURCES.names())
+    _choice("data.name", cfg.data.name, DATASETS.names())
+    _choice("backbone.dtype", cfg.backbone.dtype, DTYPES)
+    _choice("backbone.attn_implementation", cfg.backbone.attn_implementation, ATTN)
+    _choice("logger.name", cfg.logger.name, LOGGERS)
+    if cfg.pooling.name == "soft":
+        _choice("pooling.normalization", cfg.pooling.normalization, ("sigmoid", "softmax"))
+    if cfg.pooling.tau <= 0:
+        raise ConfigError(f"pooling.tau={cfg.pooling.tau} must be > 0")
+
+    bb = cfg.backbone
+    if bb.pretrained_path is None and not bb.allow_random_init:
+        raise ConfigError(
+            f"backbone={bb.preset} needs weights: set backbone.pretrained_path to a local Qwen3-VL folder "
+            "(or env AFFORDVLA_QWEN3VL_4B), or backbone.allow_random_init=true for a random-init dry run"
+        )
+    if bb.text_head_dim % 2 or sum(bb.mrope_section) != bb.text_head_dim // 2:
+        raise ConfigError(f"backbone.mrope_section={list(bb.mrope_section)} must sum to text_head_dim/2={bb.text_head_dim // 2}")
+    if bb.text_heads % bb.text_kv_heads:
+        raise ConfigError(f"backbone.text_heads={bb.text_heads} must be a multiple of text_kv_heads={bb.text_kv_heads}")
+    bad_ds = [i for i in bb.deepstack_visual_indexes if not 0 <= i < bb.vision_depth]
+    if bad_ds:
+        raise ConfigError(f"backbone.deepstack_visual_indexes={list(bb.deepstack_visual_indexes)} must lie in [0, vision_depth={bb.vision_depth})")
+    spec = vision_spec(cfg)
+
+    ah = cfg.action_head
+    if ah.hidden_dim % ah.num_heads:
+        raise ConfigError(f"action_head.hidden_dim={ah.hidden_dim} must be divisible by action_head.num_heads={ah.num_heads}")
+    if ah.num_inference_steps < 1 or ah.repeated_diffusion_steps < 1:
+        raise ConfigError("action_head.num_inference_steps and repeated_diffusion_steps must be >= 1")
+    head = cfg.affordance_head
+    if head.dim % head.num_heads:
+        raise ConfigError(f"affordance_head.dim={head.dim} must be divisible by affordance_head.num_heads={head.num_heads}")
+    if head.dim % 4:
+        raise ConfigError(f"affordance_head.dim={head.dim} must be divisible by 4 (2D sin-cos position embedding)")
+
+    source = AFFORDANCE_SOURCES.get(cfg.affordance.source)(mask_key=cfg.affordance.mask_key)
+    n_patches = spec.num_patches
+    if cfg.pooling.name == "topk_st" and source.conditions_action and not 1 <= cfg.pooling.k <= n_patches:
+        raise ConfigError(
+            f"pooling.k={cfg.pooling.k} must lie in [1, {n_patches}]: the {spec.grid[0]}x{spec.grid[1]} patch grid of "
+            f"backbone.image.resize_to={list(bb.image.resize_to)} has {n_patches} patches per view"
+        )
+
+    max_steps = cfg.trainer.max_steps
+    if cfg.trainer.fast_dev_run:
+        max_steps = max(max_steps, 1)
+    try:
+        schedule = TrainingSchedule(cfg.schedule, max_steps)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    for st in schedule.stages:
+        warm = schedule.warmup_steps(st, cfg.optim.warmup_steps, cfg.optim.warmup_ratio)
+        if warm >= st.length:
+            raise ConfigError(
+                f"optim warmup ({warm} steps) is not shorter than stage {st.name!r} ({st.length} steps): the stage "
+                "would never reach its peak LR; lower optim.warmup_steps / optim.warmup_ratio or lengthen the stage"
+            )
+    if cfg.optim.warmup_steps is not None and cfg.optim.warmup_ratio is not None:
+        raise ConfigError("set optim.warmup_steps or optim.warmup_ratio, not both (null the other)")
+
+    if not source.has_head and len(schedule.stages) > 1:
+        raise ConfigError(
+            f"schedule={cfg.schedule.name} has {len(schedule.stages)} stages that switch the affordance pathway, but "
+            f"affordance.source={cfg.affordance.source} has no affordance head to warm up; use schedule=one_stage_pred"
+        )
+    for st in schedule.stages:
+        frozen_head = not source.has_head and any(f in st.freeze for f in ("affordance_head", "aff_queries"))
+        if frozen_head:
+            raise ConfigError(f"schedule stage {st.name!r} freezes the affordance head, which affordance.source={cfg.affordance.source} lacks")
+    needed = source.required_mask_keys(schedule.pools_with_gt)
+    missing = sorted(needed - set(cfg.data.mask_keys))
+    if missing:
+        raise ConfigError(
+            f"affordance.source={cfg.affordance.source} with schedule={cfg.schedule.name} needs mask keys {missing}, "
+            f"but data={cfg.data.name} provides {list(cfg.data.mask_keys) or 'no masks'} (data.mask_keys); "
+            "annotate the dataset with masks or choose affordance=none"
+        )
+    if len(cfg.data.views) < 1:
+        raise ConfigError("data.views must name at least one camera view")
+    return schedule

@@ -1,0 +1,398 @@
+"""Flow-matching DiT action head (``f_act`` in Afford-VLA).
+
+The head predicts an action chunk ``a_{t:t+H}`` (``H = chunk_size`` steps of
+``action_dim`` values) from
+
+* the condition ``Z_t`` -- VLM hidden states concatenated with the affordance
+  embeddings, ``cond`` ``[B, L, cond_dim]`` with validity mask ``cond_mask``
+  ``[B, L]`` (True = valid token);
+* the proprioceptive state ``s_t`` -- ``state`` ``[B, state_dim]``.
+
+Token layout inside the DiT (width ``hidden_dim``)::
+
+    [ state token (1) | learned future tokens (num_future_tokens) | action tokens (H) ]
+
+Blocks alternate between cross-attention to ``Z_t`` (even index) and
+self-attention over the tokens (odd index); every block is modulated by AdaLN
+driven by the (discretised) flow-matching time.
+
+Flow-matching convention: ``t = 0`` is pure noise, ``t = 1`` is data,
+``x_t = (1 - t) * noise + t * a`` and the network regresses the velocity
+``a - noise``. Inference integrates ``dx/dt = v(x, t)`` with Euler steps from
+``t = 0`` to ``t = 1``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = ["FlowMatchingActionHead"]
+
+
+def sinusoidal_embedding(timesteps: Tensor, dim: int, max_period: float = 10000.0) -> Tensor:
+    """Sinusoidal embedding of (bucketed) timesteps ``[B] -> [B, dim]``."""
+    half = dim // 2
+    exponent = -math.log(max_period) * torch.arange(half, device=timesteps.device, dtype=torch.float32) / max(half, 1)
+    args = timesteps.float()[:, None] * torch.exp(exponent)[None, :]
+    emb = torch.cat([torch.sin(args), torch.cos(args)], dim=-1)
+    if dim % 2 == 1:
+        emb = F.pad(emb, (0, 1))
+    return emb
+
+
+class _Attention(nn.Module):
+    """Multi-head attention with an optional boolean key mask (True = attend)."""
+
+    def __init__(self, dim: int, num_heads: int, dropout: float) -> None:
+        super().__init__()
+        self.num_heads = num_heads
+        self.head_dim = dim // num_heads
+        self.dropout = dropout
+        self.to_q = nn.Linear(dim, dim)
+        self.to_kv = nn.Linear(dim, 2 * dim)
+        self.to_out = nn.Linear(dim, dim)
+
+    def forward(self, x: Tensor, context: Tensor, key_mask: Tensor | None = None) -> Tensor:
+        b, n, d = x.shape
+        m = context.shape[1]
+        q = self.to_q(x).view(b, n, self.num_heads, self.head_dim).transpose(1, 2)
+        k, v = self.to_kv(context).view(b, m, 2, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
+        attn_mask = None if key_mask is None else key_mask[:, None, None, :]
+        out = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0
+        )
+        return self.to_out(out.transpose(1, 2).reshape(b, n, d))
+
+
+class _DiTBlock(nn.Module):
+    """AdaLN-Zero DiT block: (cross- or self-) attention then a 4x MLP."""
+
+    def __init__(self, dim: int, num_heads: int, dropout: float, cross_attention: bool) -> None:
+        super().__init__()
+        self.cross_attention = cross_attention
+        self.norm1 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
+        self.attn = _Attention(dim, num_heads, dropout)
+        self.norm2 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
+        self.mlp = nn.Sequential(
+            nn.Linear(dim, 4 * dim),
+            nn.GELU(approximate="tanh"),
+            nn.Dropout(dropout),
+            nn.Linear(4 * dim, dim),
+        )
+        # shift/scale/gate for attention and MLP; zero-init => block starts as identity.
+        self.adaln = nn.Sequential(nn.SiLU(), nn.Linear(dim, 6 * dim))
+        nn.init.zeros_(self.adaln[1].weight)
+        nn.init.zeros_(self.adaln[1].bias)
+
+    def forward(self, x: Tensor, temb: Tensor, context: Tensor, context_mask: Tensor) -> Tensor:
+        shift1, scale1, gate1, shift2, scale2, gate2 = self.adaln(temb)[:, None, :].chunk(6, dim=-1)
+        h = self.norm1(x) * (1.0 + scale1) + shift1
+        if self.cross_attention:
+            h = self.attn(h, context, context_mask)
+        else:
+            h = self.attn(h, h, None)
+        x = x + gate1 * h
+        h = self.norm2(x) * (1.0 + scale2) + shift2
+        return x + gate2 * self.mlp(h)
+
+
+class FlowMatchingActionHead(nn.Module):
+    """GR00T-style flow-matching DiT action head ``f_act(Z_t, s_t) -> a_{t:t+H}``.
+
+    Shapes: ``cond`` (``Z_t``) ``[B, L, cond_dim]``, ``cond_mask`` ``[B, L]`` bool,
+    ``state`` (``s_t``) ``[B, state_dim]``, actions (``a_{t:t+H}``)
+    ``[B, chunk_size, action_dim]``.
+    """
+
+    def __init__(
+        self,
+        *,
+        cond_dim: int,
+        state_dim: int,
+        action_dim: int,
+        chunk_size: int,
+        hidden_dim: int = 768,
+        num_layers: int = 16,
+        num_heads: int = 12,
+        output_dim: int = 1024,
+        num_future_tokens: int = 32,
+        num_inference_steps: int = 4,
+        repeated_diffusion_steps: int = 4,
+        noise_beta_alpha: float = 1.5,
+        noise_beta_beta: float = 1.0,
+        noise_s: float = 0.999,
+        num_timestep_buckets: int = 1000,
+        dropout: float = 0.0,
+    ) -> None:
+        super().__init__()
+        for name, value in (
+            ("cond_dim", cond_dim),
+            ("state_dim", state_dim),
+            ("action_dim", action_dim),
+            ("chunk_size", chunk_size),
+            ("hidden_dim", hidden_dim),
+            ("num_layers", num_layers),
+            ("num_heads", num_heads),
+            ("output_dim", output_dim),
+            ("num_inference_steps", num_inference_steps),
+            ("repeated_diffusion_steps", repeated_diffusion_steps),
+            ("num_timestep_buckets", num_timestep_buckets),
+        ):
+            if int(value) < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}")
+        if num_future_tokens < 0:
+            raise ValueError(f"num_future_tokens must be >= 0, got {num_future_tokens}")
+        if hidden_dim % num_heads != 0:
+            raise ValueError(f"hidden_dim ({hidden_dim}) must be divisible by num_heads ({num_heads})")
+        if noise_beta_alpha <= 0 or noise_beta_beta <= 0:
+            raise ValueError(
+                f"noise_beta_alpha and noise_beta_beta must be > 0, got {noise_beta_alpha}, {noise_beta_beta}"
+            )
+        if not 0.0 < noise_s <= 1.0:
+            raise ValueError(f"noise_s must be in (0, 1], got {noise_s}")
+        if not 0.0 <= dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {dropout}")
+
+        self.cond_dim = cond_dim
+        self.state_dim = state_dim
+        self.action_dim = action_dim
+        self.chunk_size = chunk_size
+        self.hidden_dim = hidden_dim
+        self.num_layers = num_layers
+        self.num_heads = num_heads
+        self.output_dim = output_dim
+        self.num_future_tokens = num_future_tokens
+        self.num_inference_steps = num_inference_steps
+        self.repeated_diffusion_steps = repeated_diffusion_steps
+        self.noise_beta_alpha = float(noise_beta_alpha)
+        self.noise_beta_beta = float(noise_beta_beta)
+        self.noise_s = float(noise_s)
+        self.num_timestep_buckets = num_timestep_buckets
+
+        # Condition Z_t: LayerNorm + projection, once per forward.
+        self.cond_norm = nn.LayerNorm(cond_dim)
+        self.cond_proj = nn.Linear(cond_dim, hidden_dim)
+
+        # State s_t -> one token.
+        self.state_encoder = nn.Sequential(
+            nn.Linear(state_dim, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, hidden_dim)
+        )
+
+        # Noisy action tokens: W1(a) ++ sin(tau) -> W2 -> SiLU -> W3.
+        self.action_w1 = nn.Linear(action_dim, hidden_dim)
+        self.action_w2 = nn.Linear(2 * hidden_dim, hidden_dim)
+        self.action_w3 = nn.Linear(hidden_dim, hidden_dim)
+        self.action_pos_emb = nn.Parameter(torch.randn(chunk_size, hidden_dim) * 0.02)
+        self.future_tokens = nn.Parameter(torch.randn(num_future_tokens, hidden_dim) * 0.02)
+
+        # Timestep embedding driving AdaLN.
+        self.timestep_encoder = nn.Sequential(
+            nn.Linear(hidden_dim, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, hidden_dim)
+        )
+
+        self.blocks = nn.ModuleList(
+            _DiTBlock(hidden_dim, num_heads, dropout, cross_attention=(i % 2 == 0)) for i in range(num_layers)
+        )
+
+        self.norm_out = nn.LayerNorm(hidden_dim, elementwise_affine=False, eps=1e-6)
+        self.adaln_out = nn.Sequential(nn.SiLU(), nn.Linear(hidden_dim, 2 * hidden_dim))
+        nn.init.zeros_(self.adaln_out[1].weight)
+        nn.init.zeros_(self.adaln_out[1].bias)
+        self.proj_out = nn.Linear(hidden_dim, output_dim)
+        self.action_decoder = nn.Sequential(
+            nn.Linear(output_dim, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, action_dim)
+        )
+
+    # ------------------------------------------------------------------ validation
+    def _check_cond(self, cond: Tensor, cond_mask: Tensor, state: Tensor) -> int:
+        if not isinstance(cond, Tensor) or cond.dim() != 3 or cond.shape[-1] != self.cond_dim:
+            raise ValueError(
+                f"cond must have shape [B, L, cond_dim={self.cond_dim}], got {_shape(cond)}"
+            )
+        b, length = cond.shape[:2]
+        if length < 1:
+            raise ValueError("cond must have at least one token (L >= 1)")
+        if not isinstance(cond_mask, Tensor) or tuple(cond_mask.shape) != (b, length):
+            raise ValueError(f"cond_mask must have shape [B, L]=[{b}, {length}], got {_shape(cond_mask)}")
+        if cond_mask.dtype != torch.bool:
+            raise ValueError(f"cond_mask must be a bool tensor (True = valid), got dtype {cond_mask.dtype}")
+        if not bool(cond_mask.any(dim=1).all()):
+            bad = (~cond_mask.any(dim=1)).nonzero().flatten().tolist()
+            raise ValueError(f"cond_mask has rows with no valid condition token (batch indices {bad})")
+        if not isinstance(state, Tensor) or tuple(state.shape) != (b, self.state_dim):
+            raise ValueError(f"state must have shape [B, state_dim]=[{b}, {self.state_dim}], got {_shape(state)}")
+        return b
+
+    def _check_chunk(self, name: str, x: Tensor, b: int) -> None:
+        expected = (b, self.chunk_size, self.action_dim)
+        if not isinstance(x, Tensor) or tuple(x.shape) != expected:
+            raise ValueError(
+                f"{name} must have shape [B, chunk_size, action_dim]={list(expected)}, got {_shape(x)}"
+            )
+
+    # ------------------------------------------------------------------ time
+    def sample_time(self, batch_size: int, device, generator: torch.Generator | None = None) -> Tensor:
+        """Training times ``t = (s - Beta(alpha, beta)) / s`` clipped to [0, 1], shape ``[batch_size]``.
+
+        With ``noise_beta_beta == 1`` the Beta draw uses the inverse CDF ``u ** (1 / alpha)``
+        and honours ``generator``. For a general Beta the draw goes through
+        ``torch.distributions.Beta`` and ``generator`` is ignored (global RNG).
+        """
+        if self.noise_beta_beta == 1.0:
+            u = torch.rand(batch_size, device=device, generator=generator)
+            beta = u.pow(1.0 / self.noise_beta_alpha)
+        else:
+            dist = torch.distributions.Beta(
+                torch.tensor(self.noise_beta_alpha, device=device), torch.tensor(self.noise_beta_beta, device=device)
+            )
+            beta = dist.sample((batch_size,))
+        t = (self.noise_s - beta) / self.noise_s
+        return t.clamp(0.0, 1.0)
+
+    def _time_buckets(self, t: Tensor) -> Tensor:
+        return (t * self.num_timestep_buckets).floor().clamp(0, self.num_timestep_buckets - 1)
+
+    # ------------------------------------------------------------------ network
+    def velocity(self, noisy_actions: Tensor, t: Tensor, cond: Tensor, cond_mask: Tensor, state: Tensor) -> Tensor:
+        """Predicted velocity ``v(x_t, t | Z_t, s_t)``.
+
+        Args:
+            noisy_actions: ``x_t`` ``[B, chunk_size, action_dim]``.
+            t: flow time in [0, 1], ``[B]`` (or a scalar, broadcast over the batch).
+            cond: ``Z_t`` ``[B, L, cond_dim]``; cond_mask ``[B, L]`` bool, True = valid.
+            state: ``s_t`` ``[B, state_dim]``.
+
+        Returns:
+            ``[B, chunk_size, action_dim]``.
+        """
+        b = self._check_cond(cond, cond_mask, state)
+        self._check_chunk("noisy_actions", noisy_actions, b)
+        if not isinstance(t, Tensor):
+            t = torch.as_tensor(t, dtype=noisy_actions.dtype, device=noisy_actions.device)
+        if t.dim() == 0:
+            t = t.expand(b)
+        if tuple(t.shape) != (b,):
+            raise ValueError(f"t must have shape [B]=[{b}] (or be a scalar), got {_shape(t)}")
+        t = t.to(device=noisy_actions.device, dtype=noisy_actions.dtype)
+
+        # Padded condition tokens are zeroed before any computation and excluded by the
+        # attention mask, so their content cannot reach the output (not even NaN/inf).
+        cond = torch.where(cond_mask[..., None], cond, torch.zeros((), dtype=cond.dtype, device=cond.device))
+        context = self.cond_proj(self.cond_norm(cond))
+
+        tau = sinusoidal_embedding(self._time_buckets(t), self.hidden_dim).to(noisy_actions.dtype)
+        temb = self.timestep_encoder(tau)
+
+        state_tok = self.state_encoder(state)[:, None, :]
+        a = self.action_w1(noisy_actions)
+        a = torch.cat([a, tau[:, None, :].expand(-1, self.chunk_size, -1)], dim=-1)
+        a = self.action_w3(F.silu(self.action_w2(a))) + self.action_pos_emb[None]
+        future = self.future_tokens[None].expand(b, -1, -1)
+        x = torch.cat([state_tok, future, a], dim=1)
+
+        for block in self.blocks:
+            x = block(x, temb, context, cond_mask)
+
+        shift, scale = self.adaln_out(temb)[:, None, :].chunk(2, dim=-1)
+        x = self.proj_out(self.norm_out(x) * (1.0 + scale) + shift)
+        return self.action_decoder(x[:, -self.chunk_size :])
+
+    # ------------------------------------------------------------------ training
+    def forward(
+        self,
+        cond: Tensor,
+        cond_mask: Tensor,
+        state: Tensor,
+        actions: Tensor,
+        action_mask: Tensor | None = None,
+        action_dim_mask: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
+        """Scalar flow-matching loss for ground-truth ``a_{t:t+H}`` (``actions`` ``[B, H, D]``).
+
+        ``action_mask`` ``[B, H]`` bool marks valid steps, ``action_dim_mask`` ``[B, D]`` or ``[D]``
+        bool marks existing dims; both default to all-valid. Invalid entries are zeroed in the
+        network input and excluded from the loss. Each sample is repeated
+        ``repeated_diffusion_steps`` times with independent (noise, t) draws.
+        """
+        b = self._check_cond(cond, cond_mask, state)
+        self._check_chunk("actions", actions, b)
+        h, d = self.chunk_size, self.action_dim
+        device = actions.device
+
+        if action_mask is None:
+            step_mask = torch.ones(b, h, dtype=torch.bool, device=device)
+        else:
+            if not isinstance(action_mask, Tensor) or tuple(action_mask.shape) != (b, h):
+                raise ValueError(f"action_mask must have shape [B, chunk_size]=[{b}, {h}], got {_shape(action_mask)}")
+            if action_mask.dtype != torch.bool:
+                raise ValueError(f"action_mask must be a bool tensor, got dtype {action_mask.dtype}")
+            step_mask = action_mask
+        if action_dim_mask is None:
+            dim_mask = torch.ones(b, d, dtype=torch.bool, device=device)
+        else:
+            if not isinstance(action_dim_mask, Tensor) or tuple(action_dim_mask.shape) not in ((b, d), (d,)):
+                raise ValueError(
+                    f"action_dim_mask must have shape [B, action_dim]=[{b}, {d}] or [action_dim]=[{d}], "
+                    f"got {_shape(action_dim_mask)}"
+                )
+            if action_dim_mask.dtype != torch.bool:
+                raise ValueError(f"action_dim_mask must be a bool tensor, got dtype {action_dim_mask.dtype}")
+            dim_mask = action_dim_mask.expand(b, d) if action_dim_mask.dim() == 1 else action_dim_mask
+        valid = step_mask[:, :, None] & dim_mask[:, None, :]  # [B, H, D]
+
+        r = self.repeated_diffusion_steps
+        if r > 1:
+            cond = cond.repeat_interleave(r, dim=0)
+            cond_mask = cond_mask.repeat_interleave(r, dim=0)
+            state = state.repeat_interleave(r, dim=0)
+            actions = actions.repeat_interleave(r, dim=0)
+            valid = valid.repeat_interleave(r, dim=0)
+        n = b * r
+
+        zero = torch.zeros((), dtype=actions.dtype, device=device)
+        actions = torch.where(valid, actions, zero)
+        noise = torch.randn(n, h, d, device=device, dtype=actions.dtype, generator=generator)
+        t = self.sample_time(n, device, generator=generator).to(actions.dtype)
+        tb = t[:, None, None]
+        x_t = (1.0 - tb) * noise + tb * actions
+        target = actions - noise
+
+        pred = self.velocity(x_t, t, cond, cond_mask, state)
+        sq_err = torch.where(valid, (pred - target).square(), zero)
+        return sq_err.sum() / valid.sum().clamp_min(1).to(sq_err.dtype)
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def sample(
+        self,
+        cond: Tensor,
+        cond_mask: Tensor,
+        state: Tensor,
+        num_steps: int | None = None,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
+        """Euler-integrate from ``x_0 ~ N(0, I)`` to an action chunk ``a_{t:t+H}`` ``[B, H, D]``.
+
+        ``num_steps`` (default ``num_inference_steps``) = N; ``t_i = i / N``, ``x += v(x, t_i) / N``.
+        The module's train/eval mode is left to the caller.
+        """
+        b = self._check_cond(cond, cond_mask, state)
+        n_steps = self.num_inference_steps if num_steps is None else int(num_steps)
+        if n_steps < 1:
+            raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+        dtype = cond.dtype if cond.is_floating_point() else torch.float32
+        x = torch.randn(b, self.chunk_size, self.action_dim, device=cond.device, dtype=dtype, generator=generator)
+        dt = 1.0 / n_steps
+        for i in range(n_steps):
+            t = torch.full((b,), i / n_steps, device=cond.device, dtype=dtype)
+            x = x + dt * self.velocity(x, t, cond, cond_mask, state)
+        return x
+
+
+def _shape(x) -> str:
+    return str(list(x.shape)) if isinstance(x, Tensor) else type(x).__name__

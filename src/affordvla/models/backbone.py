@@ -1,0 +1,215 @@
+"""The Qwen3-VL backbone: one forward gives H_t, the <AFF> states A_t and pre-merger patch features P_t.
+
+Built through transformers' ``Qwen3VLForConditionalGeneration`` either from an architecture
+description (random init: the tiny/small presets, or the 4B architecture for dry runs) or from a
+local directory (``local_files_only``; never a hub).
+
+Sequence layout per sample (the chat format of Qwen3-VL)::
+
+    <|im_start|>user\n [<|vision_start|> <|image_pad|>*T <|vision_end|>] * V  instruction <|im_end|>\n
+    <|im_start|>assistant\n  <AFF>*(V*K)  <pad>...
+
+The <AFF> queries sit after the instruction, in the assistant turn, view-major. Being last, they
+attend to every image and text token, while no original token attends to them (causal
+attention), so H_t is exactly the hidden states the same VLM gives without <AFF> tokens.
+Their input embeddings are the learnable ``Q[k] + E[v]`` (shared queries + view embedding).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+from torch import nn
+from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration, PreTrainedTokenizerBase
+
+from affordvla.models.tokenizer import (
+    AFF_TOKEN,
+    IM_END,
+    IM_START,
+    IMAGE_PAD,
+    VISION_END,
+    VISION_START,
+    special_token_ids,
+)
+from affordvla.models.vision_input import VisionInputSpec, merge_window_to_raster, patchify, preprocess_images
+
+
+@dataclass
+class BackboneOutput:
+    """``hidden`` [B, L, C_llm] (H_t at positions where ``hidden_mask``), ``hidden_mask`` [B, L] bool,
+    ``aff_states`` [B, V, K, C_llm] (A_t) or None, ``patch_features`` [B, V, N, C_vis] (P_t, raster)."""
+
+    hidden: torch.Tensor
+    hidden_mask: torch.Tensor
+    aff_states: torch.Tensor | None
+    patch_features: torch.Tensor
+    grid: tuple[int, int]
+
+
+def build_qwen3vl_config(arch: dict[str, Any], token_ids: dict[str, int], vocab_size: int) -> Qwen3VLConfig:
+    """A ``Qwen3VLConfig`` from the flat architecture fields of ``BackboneConfig``."""
+    head_dim = arch["text_head_dim"]
+    mrope = list(arch["mrope_section"])
+    if sum(mrope) != head_dim // 2:
+        raise ValueError(f"backbone.mrope_section={mrope} must sum to text_head_dim/2={head_dim // 2}")
+    depth = arch["vision_depth"]
+    deepstack = list(arch["deepstack_visual_indexes"])
+    if any(i < 0 or i >= depth for i in deepstack):
+        raise ValueError(f"backbone.deepstack_visual_indexes={deepstack} must lie in [0, vision_depth={depth})")
+    text = dict(
+        vocab_size=vocab_size,
+        hidden_size=arch["text_hidden_size"],
+        intermediate_size=arch["text_intermediate_size"],
+        num_hidden_layers=arch["text_layers"],
+        num_attention_heads=arch["text_heads"],
+        num_key_value_heads=arch["text_kv_heads"],
+        head_dim=head_dim,
+        max_position_embeddings=arch["max_position_embeddings"],
+        rope_parameters={"rope_type": "default", "rope_theta": arch["rope_theta"], "mrope_section": mrope, "mrope_interleaved": True},
+        pad_token_id=token_ids["<|endoftext|>"],
+        bos_token_id=token_ids["<|im_start|>"],
+        eos_token_id=token_ids["<|im_end|>"],
+        tie_word_embeddings=arch["tie_word_embeddings"],
+    )
+    vision = dict(
+        depth=depth,
+        hidden_size=arch["vision_hidden_size"],
+        intermediate_size=arch["vision_intermediate_size"],
+        num_heads=arch["vision_heads"],
+        out_hidden_size=arch["text_hidden_size"],
+        patch_size=arch["patch_size"],
+        spatial_merge_size=arch["spatial_merge_size"],
+        temporal_patch_size=arch["temporal_patch_size"],
+        num_position_embeddings=arch["num_position_embeddings"],
+        deepstack_visual_indexes=deepstack,
+    )
+    return Qwen3VLConfig(
+        text_config=text,
+        vision_config=vision,
+        image_token_id=token_ids[IMAGE_PAD],
+        video_token_id=token_ids["<|video_pad|>"],
+        vision_start_token_id=token_ids[VISION_START],
+        vision_end_token_id=token_ids[VISION_END],
+        tie_word_embeddings=arch["tie_word_embeddings"],
+    )
+
+
+def load_qwen3vl_local(path: str | Path, attn_implementation: str, dtype: torch.dtype) -> Qwen3VLForConditionalGeneration:
+    path = Path(path)
+    if not (path / "config.json").is_file():
+        raise FileNotFoundError(
+            f"backbone.pretrained_path={str(path)!r} has no config.json; point it at a local folder saved by "
+            "save_pretrained (e.g. a downloaded Qwen3-VL-4B-Instruct snapshot)"
+        )
+    return Qwen3VLForConditionalGeneration.from_pretrained(
+        str(path), local_files_only=True, attn_implementation=attn_implementation, dtype=dtype
+    )
+
+
+class Qwen3VLBackbone(nn.Module):
+    """Wraps a Qwen3-VL model; builds the multimodal sequence and returns H_t, A_t and P_t in one pass."""
+
+    def __init__(
+        self,
+        model: Qwen3VLForConditionalGeneration,
+        tokenizer: PreTrainedTokenizerBase,
+        vision: VisionInputSpec,
+        num_views: int,
+        num_aff_queries: int,
+    ) -> None:
+        super().__init__()
+        vcfg = model.config.vision_config
+        if vcfg.patch_size != vision.patch_size or vcfg.spatial_merge_size != vision.merge_size:
+            raise ValueError(
+                f"image spec (patch {vision.patch_size}, merge {vision.merge_size}) disagrees with the model "
+                f"(patch {vcfg.patch_size}, merge {vcfg.spatial_merge_size})"
+            )
+        self.model = model
+        self.tokenizer = tokenizer
+        self.vision = vision
+        self.num_views = num_views
+        self.num_aff_queries = num_aff_queries
+        self.ids = special_token_ids(tokenizer)
+        self.llm_dim = model.config.text_config.hidden_size
+        self.vis_dim = vcfg.hidden_size
+        emb_rows = model.get_input_embeddings().weight.shape[0]
+        if max(self.ids.values()) >= emb_rows:
+            model.resize_token_embeddings(len(tokenizer))
+        if num_aff_queries > 0:
+            # Q[k] (shared) + E[v] (view-aware): the <AFF> input embeddings.
+            std = model.config.text_config.initializer_range
+            self.aff_queries = nn.Parameter(torch.randn(num_aff_queries, self.llm_dim) * std)
+            self.view_embed = nn.Parameter(torch.zeros(num_views, self.llm_dim))
+        self._prefix = tokenizer(f"{IM_START}user\n", add_special_tokens=False).input_ids
+        self._suffix = tokenizer(f"{IM_END}\n{IM_START}assistant\n", add_special_tokens=False).input_ids
+
+    @property
+    def language_model(self) -> nn.Module:
+        return self.model.model.language_model
+
+    @property
+    def visual(self) -> nn.Module:
+        return self.model.model.visual
+
+    def build_input_ids(self, instructions: Sequence[str], device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        """Token ids [B, L] (right-padded) and attention mask [B, L] for the layout in the module doc."""
+        n_img = self.vision.num_llm_tokens
+        view_block = [self.ids[VISION_START]] + [self.ids[IMAGE_PAD]] * n_img + [self.ids[VISION_END]]
+        aff = [self.ids[AFF_TOKEN]] * (self.num_views * self.num_aff_queries)
+        rows = []
+        for text in instructions:
+            if not isinstance(text, str) or not text.strip():
+                raise ValueError(f"instruction must be a non-empty string, got {text!r}")
+            words = self.tokenizer(text, add_special_tokens=False).input_ids
+            rows.append(self._prefix + view_block * self.num_views + words + self._suffix + aff)
+        length = max(len(r) for r in rows)
+        pad = self.ids["<|endoftext|>"]
+        ids = torch.full((len(rows), length), pad, dtype=torch.long)
+        mask = torch.zeros((len(rows), length), dtype=torch.long)
+        for i, r in enumerate(rows):
+            ids[i, : len(r)] = torch.tensor(r)
+            mask[i, : len(r)] = 1
+        return ids.to(device), mask.to(device)
+
+    def forward(self, images: torch.Tensor, instructions: Sequence[str]) -> BackboneOutput:
+        """``images`` [B, V, 3, H, W] uint8 or float in [0, 1]; ``instructions`` B strings."""
+        if images.ndim != 5 or images.shape[1] != self.num_views:
+            raise ValueError(f"images must be [B, V={self.num_views}, 3, H, W], got {tuple(images.shape)}")
+        b, v = images.shape[:2]
+        if len(instructions) != b:
+            raise ValueError(f"got {len(instructions)} instructions for a batch of {b}")
+        device = images.device
+        pixels = preprocess_images(images.flatten(0, 1), self.vision).to(self.visual.dtype)
+        pixel_values, grid_thw = patchify(pixels, self.vision)
+        input_ids, attention_mask = self.build_input_ids(instructions, device)
+        is_image = input_ids == self.ids[IMAGE_PAD]
+        mm_token_type_ids = is_image.int()
+        position_ids, _ = self.model.model.get_rope_index(
+            input_ids, mm_token_type_ids=mm_token_type_ids, image_grid_thw=grid_thw, attention_mask=attention_mask
+        )
+        embeds = self.model.get_input_embeddings()(input_ids)
+        is_aff = input_ids == self.ids[AFF_TOKEN]
+        if self.num_aff_queries > 0:
+            q = (self.view_embed[:, None, :] + self.aff_queries[None, :, :]).reshape(-1, self.llm_dim)
+            embeds = embeds.masked_scatter(is_aff[..., None], q.to(embeds.dtype).repeat(b, 1))
+        # One pass: the model runs the vision encoder itself and returns its pre-merger output.
+        out = self.model.model(
+            inputs_embeds=embeds,
+            attention_mask=attention_mask,
+            position_ids=position_ids,
+            pixel_values=pixel_values,
+            image_grid_thw=grid_thw,
+            use_cache=False,
+        )
+        hidden = out.last_hidden_state
+        gh, gw = self.vision.grid
+        patches = out.image_outputs.last_hidden_state.reshape(b, v, gh * gw, self.vis_dim)
+        patches = merge_window_to_raster(patches, (gh, gw), self.vision.merge_size)
+        aff_states = None
+        if self.num_aff_queries > 0:
+            aff_states = hidden[is_aff].reshape(b, v, self.num_aff_queries, self.llm_dim)
+        hidden_mask = attention_mask.bool() & ~is_aff
+        return BackboneOutput(hidden=hidden, hidden_mask=hidden_mask, aff_states=aff_states, patch_features=patches, grid=(gh, gw))

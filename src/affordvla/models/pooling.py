@@ -1,0 +1,231 @@
+"""Mask pooling: (P_t, G_t) -> one pooled patch feature, and W_aff -> affordance embedding r_t.
+
+A strategy pools the patch features ``P_t [B, N, C_vis]`` under the predicted affordance logits
+``G_t [B, N]`` (:meth:`MaskPooling.forward`) or under a given coverage mask, e.g. ground truth or
+an external segmenter (:meth:`MaskPooling.pool_mask`). :class:`AffordanceEmbedder` then applies
+``r_t = W_aff(pooled)`` with ``W_aff: Linear(C_vis -> C_llm)``.
+
+Empty-region rule (all strategies and ``pool_mask``): if a selection contains no patch, the
+pooled feature falls back to the uniform mean over all N patches and ``PoolingOutput.empty`` is
+True for that row. Outputs are therefore never NaN.
+
+Logits/masks may be given flat ``[B, N]`` or as a grid ``[B, gh, gw]`` (flattened in raster
+order).
+"""
+
+from __future__ import annotations
+
+import inspect
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from affordvla.registry import Registry
+
+__all__ = [
+    "POOLING",
+    "PoolingOutput",
+    "MaskPooling",
+    "HardRegionPooling",
+    "DenseSoftPooling",
+    "TopKStraightThroughPooling",
+    "AffordanceEmbedder",
+    "build_pooling",
+]
+
+POOLING: Registry["MaskPooling"] = Registry("pooling strategy")
+
+
+@dataclass
+class PoolingOutput:
+    """``pooled [B, C]``; ``weights [B, N]`` actually used (rows sum to 1, detached);
+    ``empty [B] bool``: the selection was empty and the uniform-mean fallback was used."""
+
+    pooled: Tensor
+    weights: Tensor
+    empty: Tensor
+
+
+def _check_inputs(features: Tensor, scores: Tensor, what: str) -> Tensor:
+    """Validate ``features [B, N, C]`` and flatten ``scores`` to ``[B, N]``."""
+    if features.ndim != 3:
+        raise ValueError(f"features must be [B, N, C], got {tuple(features.shape)}")
+    if scores.ndim > 2:
+        scores = scores.flatten(1)
+    if scores.ndim != 2 or scores.shape != features.shape[:2]:
+        raise ValueError(
+            f"{what} must be [B, N] (or [B, gh, gw]) matching features [B, N, C]={tuple(features.shape)}, "
+            f"got {tuple(scores.shape)}"
+        )
+    if features.shape[1] == 0:
+        raise ValueError("features has N=0 patches; cannot pool")
+    return scores
+
+
+def _weighted_mean(features: Tensor, weights: Tensor) -> Tensor:
+    """``weights [B, N] @ features [B, N, C] -> [B, C]`` in the features' dtype."""
+    return torch.bmm(weights.to(features.dtype).unsqueeze(1), features).squeeze(1)
+
+
+def _region_mean(features: Tensor, selected: Tensor) -> PoolingOutput:
+    """Mean of features over ``selected [B, N] bool``; empty rows fall back to the uniform mean."""
+    n = selected.shape[1]
+    sel = selected.to(torch.float32)
+    count = sel.sum(dim=1, keepdim=True)  # [B, 1]
+    empty = count.squeeze(1) == 0
+    uniform = torch.full_like(sel, 1.0 / n)
+    weights = torch.where(empty.unsqueeze(1), uniform, sel / count.clamp_min(1.0))
+    return PoolingOutput(pooled=_weighted_mean(features, weights), weights=weights, empty=empty)
+
+
+class MaskPooling(nn.Module):
+    """Base class: pools P_t ``[B, N, C]`` to ``[B, C]`` with predicted logits G_t or a given mask.
+
+    ``differentiable`` says whether gradients reach the logits G_t.
+    """
+
+    differentiable: bool = False
+
+    def forward(self, features: Tensor, logits: Tensor) -> PoolingOutput:  # pragma: no cover - abstract
+        """Pool ``features [B, N, C]`` with predicted ``logits [B, N]`` (G_t)."""
+        raise NotImplementedError
+
+    def pool_mask(self, features: Tensor, mask: Tensor) -> PoolingOutput:
+        """Pool with a given soft coverage ``mask [B, N]`` in [0, 1]: region mean over patches with
+        ``mask >= 0.5``; no gradient reaches the mask (features still get one). Same for all strategies."""
+        mask = _check_inputs(features, mask, "mask")
+        return _region_mean(features, mask.detach() >= 0.5)
+
+
+@POOLING.register("hard")
+class HardRegionPooling(MaskPooling):
+    """Binary region ``sigmoid(G_t) > threshold``; mean of P_t inside. No gradient to G_t."""
+
+    differentiable = False
+
+    def __init__(self, threshold: float = 0.5) -> None:
+        super().__init__()
+        if not 0.0 < threshold < 1.0:
+            raise ValueError(f"threshold must be in (0, 1), got {threshold}")
+        self.threshold = float(threshold)
+
+    def forward(self, features: Tensor, logits: Tensor) -> PoolingOutput:
+        logits = _check_inputs(features, logits, "logits")
+        return _region_mean(features, torch.sigmoid(logits.detach().float()) > self.threshold)
+
+    def extra_repr(self) -> str:
+        return f"threshold={self.threshold}"
+
+
+@POOLING.register("soft")
+class DenseSoftPooling(MaskPooling):
+    """Dense weighted mean over all patches; differentiable in G_t.
+
+    ``"sigmoid"``: ``w = sigmoid(G) / sum(sigmoid(G))`` (computed stably as ``softmax(logsigmoid(G))``,
+    so very negative logits never divide by zero); ``"softmax"``: ``w = softmax(G / tau)``.
+    Weights are computed in at least fp32. Never empty.
+    """
+
+    differentiable = True
+    NORMALIZATIONS = ("sigmoid", "softmax")
+
+    def __init__(self, normalization: str = "sigmoid", tau: float = 1.0) -> None:
+        super().__init__()
+        if normalization not in self.NORMALIZATIONS:
+            raise ValueError(
+                f"unknown normalization {normalization!r}; valid values: {', '.join(self.NORMALIZATIONS)}"
+            )
+        if tau <= 0:
+            raise ValueError(f"tau must be > 0, got {tau}")
+        self.normalization = normalization
+        self.tau = float(tau)
+
+    def forward(self, features: Tensor, logits: Tensor) -> PoolingOutput:
+        logits = _check_inputs(features, logits, "logits")
+        g = logits.to(torch.promote_types(logits.dtype, torch.float32))
+        if self.normalization == "sigmoid":
+            w = torch.softmax(F.logsigmoid(g), dim=-1)
+        else:
+            w = torch.softmax(g / self.tau, dim=-1)
+        pooled = torch.bmm(w.unsqueeze(1), features.to(w.dtype)).squeeze(1).to(features.dtype)
+        empty = torch.zeros(features.shape[0], dtype=torch.bool, device=features.device)
+        return PoolingOutput(pooled=pooled, weights=w.detach(), empty=empty)
+
+    def extra_repr(self) -> str:
+        return f"normalization={self.normalization!r}, tau={self.tau}"
+
+
+@POOLING.register("topk_st")
+class TopKStraightThroughPooling(MaskPooling):
+    """Hard top-k mean forward, straight-through softmax surrogate backward.
+
+    Forward: mean of P_t at the k highest logits. Training backward follows
+    ``m_st = m_hard + q - q.detach()``, ``q = k * softmax(G / tau)``, ``pooled = (m_st @ P) / k``.
+    Implemented as ``hard_mean + ((q - q.detach()) @ P) / k``, which has the same gradient and a
+    forward value bit-identical to the hard top-k mean. ``q`` and its product with P are computed
+    in at least fp32 (bf16/fp16 logits are upcast; autocast is disabled there). In eval mode (or
+    with grad disabled) only the hard top-k is computed.
+    """
+
+    differentiable = True
+
+    def __init__(self, k: int = 16, tau: float = 1.0) -> None:
+        super().__init__()
+        if int(k) != k or k < 1:
+            raise ValueError(f"k must be a positive integer, got {k}")
+        if tau <= 0:
+            raise ValueError(f"tau must be > 0, got {tau}")
+        self.k = int(k)
+        self.tau = float(tau)
+
+    def forward(self, features: Tensor, logits: Tensor) -> PoolingOutput:
+        logits = _check_inputs(features, logits, "logits")
+        n = logits.shape[1]
+        if self.k > n:
+            raise ValueError(f"top-k pooling needs k <= N, got k={self.k} > N={n}")
+        idx = logits.detach().topk(self.k, dim=-1).indices  # [B, k]
+        m_hard = torch.zeros(logits.shape, dtype=torch.float32, device=logits.device).scatter_(-1, idx, 1.0)
+        gathered = features.gather(1, idx.unsqueeze(-1).expand(-1, -1, features.shape[-1]))  # [B, k, C]
+        pooled = gathered.mean(dim=1)
+        if self.training and torch.is_grad_enabled() and logits.requires_grad:
+            dtype = torch.promote_types(torch.promote_types(logits.dtype, features.dtype), torch.float32)
+            with torch.autocast(device_type=logits.device.type, enabled=False):
+                q = self.k * torch.softmax(logits.to(dtype) / self.tau, dim=-1)  # [B, N]
+                surrogate = torch.bmm((q - q.detach()).unsqueeze(1), features.to(dtype)).squeeze(1) / self.k
+            pooled = (pooled.to(dtype) + surrogate).to(features.dtype)  # value: exactly the hard mean
+        empty = torch.zeros(features.shape[0], dtype=torch.bool, device=features.device)
+        return PoolingOutput(pooled=pooled, weights=m_hard / self.k, empty=empty)
+
+    def extra_repr(self) -> str:
+        return f"k={self.k}, tau={self.tau}"
+
+
+class AffordanceEmbedder(nn.Module):
+    """Pooling + W_aff: (P_t [B, N, C_vis], G_t or mask [B, N]) -> r_t [B, C_llm]."""
+
+    def __init__(self, *, pooling: MaskPooling, vis_dim: int, llm_dim: int) -> None:
+        super().__init__()
+        self.pooling = pooling
+        self.w_aff = nn.Linear(vis_dim, llm_dim)
+
+    def from_logits(self, features: Tensor, logits: Tensor) -> tuple[Tensor, PoolingOutput]:
+        """r_t = W_aff(pool(P_t, G_t)) with the predicted logits."""
+        out = self.pooling(features, logits)
+        return self.w_aff(out.pooled), out
+
+    def from_mask(self, features: Tensor, mask: Tensor) -> tuple[Tensor, PoolingOutput]:
+        """r_t = W_aff(region mean of P_t under a given mask)."""
+        out = self.pooling.pool_mask(features, mask)
+        return self.w_aff(out.pooled), out
+
+
+def build_pooling(name: str, **kwargs) -> MaskPooling:
+    """Instantiate the pooling strategy registered as ``name`` (KeyError lists valid names)."""
+    cls = POOLING.get(name)
+    try:
+        inspect.signature(cls).bind(**kwargs)
+    except TypeError as exc:
+        raise TypeError(f"invalid arguments for pooling strategy {name!r} ({cls.__name__}): {exc}") from None
+    return cls(**kwargs)

@@ -1,0 +1,121 @@
+"""The LightningModule: L_joint = w_act * L_act + w_aff * L_aff under a stage schedule.
+
+It receives a built :class:`AffordVLAPolicy` and a :class:`TrainingSchedule`; it does not build
+parts from strings. Stage changes (freezing, pooling source, loss weights) are applied at the
+start of every batch from the global step, so they also hold after a resume.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import lightning as L
+import torch
+from torchmetrics.classification import BinaryJaccardIndex
+
+from affordvla.config.schema import OptimConfig
+from affordvla.models.policy import AffordVLAPolicy
+from affordvla.training.optim import build_optimizer
+from affordvla.training.schedule import FREEZABLE, Stage, TrainingSchedule
+
+CHECKPOINT_KEY = "affordvla"
+
+
+class AffordVLAModule(L.LightningModule):
+    def __init__(
+        self,
+        policy: AffordVLAPolicy,
+        schedule: TrainingSchedule,
+        optim: OptimConfig,
+        checkpoint_meta: dict[str, Any] | None = None,
+    ) -> None:
+        super().__init__()
+        self.policy = policy
+        self.schedule = schedule
+        self.optim_cfg = optim
+        self.checkpoint_meta = dict(checkpoint_meta or {})
+        self._applied_stage: int | None = None
+        self._parts = policy.parameter_groups()
+        self.val_iou = BinaryJaccardIndex(threshold=0.5)
+
+    # ----------------------------------------------------------------- stages
+    @property
+    def stage(self) -> Stage:
+        return self.schedule.stage_at(self.global_step)
+
+    def apply_stage(self, stage: Stage) -> None:
+        """Freeze the stage's ``freeze`` parts and unfreeze the rest (idempotent)."""
+        for part in FREEZABLE:
+            trainable = part not in stage.freeze
+            for p in self._parts[part]:
+                p.requires_grad_(trainable)
+        self._applied_stage = stage.index
+
+    def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
+        stage = self.stage
+        if stage.index != self._applied_stage:
+            if self._applied_stage is not None:
+                self.print(f"[affordvla] step {self.global_step}: entering stage {stage.index} {stage.name!r}")
+            self.apply_stage(stage)
+
+    # ----------------------------------------------------------------- steps
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        stage = self.stage
+        out = self.policy(batch, pool_with=stage.pool_with, action_grad=stage.act_loss_weight > 0)
+        loss = torch.zeros((), device=self.device)
+        bs = len(batch["instruction"])
+        if out.loss_act is not None:
+            loss = loss + stage.act_loss_weight * out.loss_act
+            self.log("train/loss_act", out.loss_act.detach(), prog_bar=True, batch_size=bs)
+        if out.loss_aff is not None:
+            loss = loss + stage.aff_loss_weight * out.loss_aff
+            self.log("train/loss_aff", out.loss_aff.detach(), prog_bar=True, batch_size=bs)
+        if out.conditioning.empty is not None:
+            self.log("train/empty_selection", out.conditioning.empty.float().mean(), batch_size=bs)
+        self.log("train/loss", loss.detach(), batch_size=bs)
+        self.log("train/stage", float(stage.index), batch_size=bs)
+        if not loss.requires_grad:
+            raise RuntimeError(f"stage {stage.name!r} has nothing to train: check its freeze list and loss weights")
+        return loss
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        bs = len(batch["instruction"])
+        out = self.policy(batch, pool_with="predicted")
+        if out.loss_act is not None:
+            self.log("val/loss_act", out.loss_act, batch_size=bs, sync_dist=True)
+        if out.loss_aff is not None:
+            self.log("val/loss_aff", out.loss_aff, batch_size=bs, sync_dist=True)
+        if out.logits is not None and out.target_masks is not None:
+            self.val_iou.update(torch.sigmoid(out.logits).flatten(), (out.target_masks >= 0.5).long().flatten())
+            self.log("val/mask_iou", self.val_iou, batch_size=bs)
+        pred = self.policy.predict_action(batch, generator=torch.Generator(device=self.device).manual_seed(batch_idx))["actions"]
+        valid = batch["action_mask"].bool() if "action_mask" in batch else torch.ones(pred.shape[:2], dtype=torch.bool, device=pred.device)
+        err = ((pred - batch["actions"].float()) ** 2).mean(-1)
+        self.log("val/action_mse", (err * valid).sum() / valid.sum().clamp_min(1), batch_size=bs, sync_dist=True)
+
+    # ----------------------------------------------------------------- optim
+    def configure_optimizers(self):
+        opt, sched = build_optimizer(self._parts, self.optim_cfg, self.schedule)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step", "frequency": 1}}
+
+    # ----------------------------------------------------------------- checkpoints
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint[CHECKPOINT_KEY] = {
+            **self.checkpoint_meta,
+            "norm_stats": self.policy.normalizer.describe(),
+            "schedule": self.schedule.describe(),
+            "stage": self.stage.index,
+        }
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        meta = checkpoint.get(CHECKPOINT_KEY)
+        if meta is None:
+            raise KeyError("checkpoint has no 'affordvla' metadata; it was not written by affordvla")
+        mine = self.policy.normalizer.describe()
+        theirs = meta.get("norm_stats", {})
+        for key in ("state", "action"):
+            if key in theirs and len(theirs[key]["min"]) != len(mine[key]["min"]):
+                raise ValueError(
+                    f"checkpoint {key} has {len(theirs[key]['min'])} dims but the data has {len(mine[key]['min'])}"
+                )
+        self._applied_stage = None  # re-applied from global_step at the next batch

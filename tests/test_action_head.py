@@ -1,0 +1,305 @@
+"""Tests for the flow-matching DiT action head (f_act)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from affordvla.models.action_head import FlowMatchingActionHead
+
+B, L, COND_DIM, STATE_DIM, H, D = 4, 6, 24, 5, 4, 3
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _single_thread():
+    """Tiny tensors: intra-op threading only adds overhead (and thrashes on a busy 2-core box)."""
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(prev)
+
+
+def make_head(**overrides) -> FlowMatchingActionHead:
+    kwargs = dict(
+        cond_dim=COND_DIM,
+        state_dim=STATE_DIM,
+        action_dim=D,
+        chunk_size=H,
+        hidden_dim=32,
+        num_layers=2,
+        num_heads=4,
+        output_dim=48,
+        num_future_tokens=2,
+        num_inference_steps=4,
+        repeated_diffusion_steps=1,
+    )
+    kwargs.update(overrides)
+    return FlowMatchingActionHead(**kwargs)
+
+
+def perturb(head: torch.nn.Module, seed: int = 0, std: float = 0.1) -> None:
+    """Add noise to all parameters so zero-initialised AdaLN gates become non-zero."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in head.parameters():
+            p.add_(std * torch.randn(p.shape, generator=g))
+
+
+def make_batch(seed: int = 0, batch: int = B):
+    g = torch.Generator().manual_seed(seed)
+    cond = torch.randn(batch, L, COND_DIM, generator=g)
+    cond_mask = torch.ones(batch, L, dtype=torch.bool)
+    cond_mask[0, 4:] = False
+    if batch > 1:
+        cond_mask[1, 2:] = False
+    state = torch.randn(batch, STATE_DIM, generator=g)
+    actions = torch.randn(batch, H, D, generator=g)
+    return cond, cond_mask, state, actions
+
+
+def gen(seed: int = 123) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+def test_padded_condition_tokens_have_no_influence():
+    torch.manual_seed(0)
+    head = make_head(num_layers=4, repeated_diffusion_steps=2)
+    perturb(head)
+    head.eval()
+    cond, cond_mask, state, actions = make_batch()
+    x = torch.randn(B, H, D, generator=gen(1))
+    t = torch.rand(B, generator=gen(2))
+
+    garbage = cond.clone()
+    pad = ~cond_mask
+    garbage[pad] = 1e4 * torch.randn(int(pad.sum()), COND_DIM, generator=gen(3))
+
+    v_ref = head.velocity(x, t, cond, cond_mask, state)
+    v_pad = head.velocity(x, t, garbage, cond_mask, state)
+    assert torch.allclose(v_ref, v_pad, atol=1e-6)
+
+    loss_ref = head(cond, cond_mask, state, actions, generator=gen(7))
+    loss_pad = head(garbage, cond_mask, state, actions, generator=gen(7))
+    assert torch.allclose(loss_ref, loss_pad, atol=1e-6)
+
+    # A valid token must matter (otherwise the checks above would be vacuous).
+    changed = cond.clone()
+    changed[0, 0] = torch.randn(COND_DIM, generator=gen(4))  # not a constant shift (LayerNorm-invariant)
+    v_changed = head.velocity(x, t, changed, cond_mask, state)
+    assert not torch.allclose(v_ref[0], v_changed[0], atol=1e-4)
+    assert torch.allclose(v_ref[1:], v_changed[1:], atol=1e-6)  # other samples unaffected
+    loss_changed = head(changed, cond_mask, state, actions, generator=gen(7))
+    assert not torch.allclose(loss_ref, loss_changed, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def trained():
+    torch.manual_seed(0)
+    head = make_head(repeated_diffusion_steps=4)
+    batch = make_batch(seed=5, batch=8)
+    cond, cond_mask, state, actions = batch
+    opt = torch.optim.Adam(head.parameters(), lr=1e-3)
+    g = gen(11)
+    losses = []
+    head.train()
+    for _ in range(150):
+        loss = head(cond, cond_mask, state, actions, generator=g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    head.eval()
+    return head, batch, losses
+
+
+def test_flow_matching_loss_decreases(trained):
+    _, _, losses = trained
+    assert all(torch.isfinite(torch.tensor(losses)))
+    first = sum(losses[:10]) / 10
+    last = sum(losses[-10:]) / 10
+    assert last < 0.5 * first, (first, last)
+
+
+def test_sampling_after_training_beats_noise(trained):
+    head, (cond, cond_mask, state, actions), _ = trained
+    pred = head.sample(cond, cond_mask, state, num_steps=4, generator=gen(21))
+    assert pred.shape == actions.shape
+    noise = torch.randn(actions.shape, generator=gen(21))
+    mse_pred = (pred - actions).square().mean()
+    mse_noise = (noise - actions).square().mean()
+    assert mse_pred < mse_noise, (mse_pred.item(), mse_noise.item())
+
+
+def test_sample_calls_velocity_n_times(monkeypatch):
+    torch.manual_seed(0)
+    head = make_head(num_inference_steps=4)
+    cond, cond_mask, state, _ = make_batch()
+    calls = []
+    original = head.velocity
+
+    def counting(noisy_actions, t, *args, **kwargs):
+        calls.append(t.clone())
+        return original(noisy_actions, t, *args, **kwargs)
+
+    monkeypatch.setattr(head, "velocity", counting)
+    out = head.sample(cond, cond_mask, state, generator=gen())
+    assert out.shape == (B, H, D)
+    assert len(calls) == 4
+    assert torch.allclose(torch.stack(calls)[:, 0], torch.tensor([0.0, 0.25, 0.5, 0.75]))
+
+    calls.clear()
+    out = head.sample(cond, cond_mask, state, num_steps=7, generator=gen())
+    assert out.shape == (B, H, D)
+    assert len(calls) == 7
+
+
+def test_sample_is_euler_integration():
+    torch.manual_seed(0)
+    head = make_head()
+    perturb(head)
+    head.eval()
+    cond, cond_mask, state, _ = make_batch()
+    out = head.sample(cond, cond_mask, state, num_steps=3, generator=gen(4))
+    x = torch.randn(B, H, D, generator=gen(4))
+    with torch.no_grad():
+        for i in range(3):
+            x = x + head.velocity(x, torch.full((B,), i / 3), cond, cond_mask, state) / 3
+    assert torch.allclose(out, x, atol=1e-6)
+
+
+def test_time_sampling_distribution():
+    head = make_head()
+    t = head.sample_time(20000, "cpu", generator=gen(0))
+    assert t.shape == (20000,)
+    assert t.min() >= 0.0 and t.max() <= 1.0
+    s = head.noise_s
+    expected = (s - 0.6) / s
+    assert abs(t.mean().item() - expected) < 0.02
+    # Biased towards t = 0 (noise).
+    assert (t < 0.5).float().mean() > 0.5
+    # Reproducible with the same generator.
+    assert torch.equal(head.sample_time(50, "cpu", generator=gen(1)), head.sample_time(50, "cpu", generator=gen(1)))
+
+
+def test_time_sampling_general_beta():
+    head = make_head(noise_beta_alpha=2.0, noise_beta_beta=2.0)
+    torch.manual_seed(0)
+    t = head.sample_time(5000, "cpu", generator=gen(0))
+    assert t.min() >= 0.0 and t.max() <= 1.0
+    assert abs(t.mean().item() - (head.noise_s - 0.5) / head.noise_s) < 0.03
+
+
+def test_action_mask_excludes_steps_and_dims():
+    torch.manual_seed(0)
+    head = make_head(repeated_diffusion_steps=2)
+    perturb(head)
+    cond, cond_mask, state, actions = make_batch()
+    action_mask = torch.ones(B, H, dtype=torch.bool)
+    action_mask[0, 2:] = False
+    action_mask[2, 3] = False
+
+    ref = head(cond, cond_mask, state, actions, action_mask=action_mask, generator=gen(5))
+    junk = actions.clone()
+    junk[~action_mask] = 1e3 * torch.randn(int((~action_mask).sum()), D, generator=gen(6))
+    out = head(cond, cond_mask, state, junk, action_mask=action_mask, generator=gen(5))
+    assert torch.allclose(ref, out, atol=1e-6)
+
+    valid_change = actions.clone()
+    valid_change[0, 0] += 2.0
+    out = head(cond, cond_mask, state, valid_change, action_mask=action_mask, generator=gen(5))
+    assert not torch.allclose(ref, out, atol=1e-6)
+
+    # Padded action dims ([D] and [B, D] forms).
+    dim_mask = torch.tensor([True, True, False])
+    ref = head(cond, cond_mask, state, actions, action_dim_mask=dim_mask, generator=gen(5))
+    junk = actions.clone()
+    junk[..., 2] = 1e3
+    out = head(cond, cond_mask, state, junk, action_dim_mask=dim_mask, generator=gen(5))
+    assert torch.allclose(ref, out, atol=1e-6)
+    out_b = head(cond, cond_mask, state, junk, action_dim_mask=dim_mask.expand(B, D), generator=gen(5))
+    assert torch.allclose(ref, out_b, atol=1e-6)
+    # Without the dim mask the junk dim counts.
+    out_nomask = head(cond, cond_mask, state, junk, generator=gen(5))
+    assert not torch.allclose(ref, out_nomask, atol=1e-3)
+
+
+def test_loss_matches_manual_computation():
+    torch.manual_seed(0)
+    head = make_head(repeated_diffusion_steps=1)
+    perturb(head)
+    head.eval()
+    cond, cond_mask, state, actions = make_batch()
+    loss = head(cond, cond_mask, state, actions, generator=gen(9))
+    g = gen(9)
+    noise = torch.randn(B, H, D, generator=g)
+    t = head.sample_time(B, "cpu", generator=g)
+    x_t = (1 - t[:, None, None]) * noise + t[:, None, None] * actions
+    pred = head.velocity(x_t, t, cond, cond_mask, state)
+    expected = (pred - (actions - noise)).square().mean()
+    assert torch.allclose(loss, expected, atol=1e-6)
+
+
+def test_repeated_diffusion_steps_expand_batch():
+    torch.manual_seed(0)
+    head = make_head(repeated_diffusion_steps=4)
+    cond, cond_mask, state, actions = make_batch()
+    seen = []
+    handle = head.action_decoder.register_forward_hook(lambda m, inp, out: seen.append(inp[0].shape[0]))
+    try:
+        loss = head(cond, cond_mask, state, actions, generator=gen())
+    finally:
+        handle.remove()
+    assert seen == [4 * B]
+    assert loss.dim() == 0 and torch.isfinite(loss)
+    loss.backward()
+
+
+def test_bad_inputs_raise():
+    head = make_head()
+    cond, cond_mask, state, actions = make_batch()
+    x = torch.randn(B, H, D)
+    t = torch.rand(B)
+
+    with pytest.raises(ValueError, match="cond"):
+        head.velocity(x, t, cond[..., :-1], cond_mask, state)
+    with pytest.raises(ValueError, match="cond_mask"):
+        head.velocity(x, t, cond, cond_mask[:, :-1], state)
+    with pytest.raises(ValueError, match="cond_mask"):
+        head.velocity(x, t, cond, cond_mask.float(), state)
+    with pytest.raises(ValueError, match="state"):
+        head.velocity(x, t, cond, cond_mask, state[:, :-1])
+    with pytest.raises(ValueError, match="noisy_actions"):
+        head.velocity(x[:, :-1], t, cond, cond_mask, state)
+    with pytest.raises(ValueError, match="t must"):
+        head.velocity(x, t[:-1], cond, cond_mask, state)
+    with pytest.raises(ValueError, match="actions"):
+        head(cond, cond_mask, state, actions[..., :-1])
+    with pytest.raises(ValueError, match="action_mask"):
+        head(cond, cond_mask, state, actions, action_mask=torch.ones(B, H + 1, dtype=torch.bool))
+    with pytest.raises(ValueError, match="action_dim_mask"):
+        head(cond, cond_mask, state, actions, action_dim_mask=torch.ones(D + 1, dtype=torch.bool))
+    with pytest.raises(ValueError, match="num_steps"):
+        head.sample(cond, cond_mask, state, num_steps=0)
+
+    empty = cond_mask.clone()
+    empty[2] = False
+    with pytest.raises(ValueError, match="cond_mask"):
+        head.velocity(x, t, cond, empty, state)
+    with pytest.raises(ValueError, match="cond_mask"):
+        head(cond, empty, state, actions)
+    with pytest.raises(ValueError, match="cond_mask"):
+        head.sample(cond, empty, state)
+
+    with pytest.raises(ValueError, match="num_heads"):
+        make_head(hidden_dim=30, num_heads=4)
+
+
+def test_defaults_construct_and_run_small_batch():
+    """Default (paper-size) hyper-parameters build; one velocity call on a tiny batch."""
+    head = FlowMatchingActionHead(cond_dim=COND_DIM, state_dim=STATE_DIM, action_dim=D, chunk_size=H, num_layers=2)
+    cond, cond_mask, state, _ = make_batch(batch=1)
+    with torch.no_grad():
+        v = head.velocity(torch.randn(1, H, D), torch.rand(1), cond, cond_mask, state)
+    assert v.shape == (1, H, D)
+    assert isinstance(head.blocks[0].cross_attention, bool)
+    assert [blk.cross_attention for blk in head.blocks] == [True, False]
