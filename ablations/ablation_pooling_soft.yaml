@@ -1,6 +1,7 @@
 # @package _global_
-# Pooling ablation (paper Tab. pooling), row "Dense Soft Mask Pooling" (LIBERO 96.0).
-# Two-stage warmup; in stage 2 predicted masks are pooled with dense soft weights.
+# Pooling (paper Tab. mask pooling)
+# Row: Dense Soft Mask Pooling  (paper, LIBERO avg success: 96.0)
+# Two-stage warmup; stage 2 pools predicted masks with dense soft weights.
 defaults:
   - override /affordance: internal
   - override /schedule: two_stage

@@ -139,26 +139,27 @@ def build_loggers(cfg: DictConfig, run_dir: Path) -> list:
     ]
 
 
-def build_callbacks(cfg: DictConfig, run_dir: Path) -> list:
+def build_callbacks(cfg: DictConfig, run_dir: Path, checkpointing: bool = True) -> list:
     from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
 
     cb = cfg.callbacks
-    callbacks: list = [
-        ModelCheckpoint(
+    callbacks: list = []
+    if checkpointing:
+        callbacks.append(ModelCheckpoint(
             dirpath=str(run_dir / "checkpoints"),
             filename="step{step:07d}",
             auto_insert_metric_name=False,
             every_n_train_steps=cb.checkpoint_every_n_steps,
             save_last=cb.save_last,
             save_top_k=cb.save_top_k,
-        )
-    ]
+        ))
     if cb.lr_monitor and cfg.logger.name != "none":
         callbacks.append(LearningRateMonitor(logging_interval="step"))
     return callbacks
 
 
-def build_trainer(cfg: DictConfig, run_dir: Path, **overrides):
+def build_trainer(cfg: DictConfig, run_dir: Path, extra_callbacks: tuple = (), checkpointing: bool = True, **overrides):
+    """A Lightning Trainer from ``cfg.trainer``; ``extra_callbacks`` are appended to the configured ones."""
     import lightning as L
 
     t = cfg.trainer
@@ -182,7 +183,8 @@ def build_trainer(cfg: DictConfig, run_dir: Path, **overrides):
         benchmark=t.benchmark,
         default_root_dir=str(run_dir),
         logger=build_loggers(cfg, run_dir) or False,
-        callbacks=build_callbacks(cfg, run_dir),
+        callbacks=build_callbacks(cfg, run_dir, checkpointing) + list(extra_callbacks),
+        enable_checkpointing=checkpointing,
         enable_model_summary=False,
     )
     kwargs.update(overrides)

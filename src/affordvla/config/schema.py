@@ -167,7 +167,6 @@ class DataConfig:
     val_batch_size: int = 16
     num_workers: int = 0
     seed: int = 0
-    stats_samples: int = 512
     normalization: NormalizationConfig = field(default_factory=NormalizationConfig)
 
 

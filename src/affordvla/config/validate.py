@@ -89,9 +89,8 @@ def validate(cfg: DictConfig) -> TrainingSchedule:
             f"backbone.image.resize_to={list(bb.image.resize_to)} has {n_patches} patches per view"
         )
 
-    max_steps = cfg.trainer.max_steps
-    if cfg.trainer.fast_dev_run:
-        max_steps = max(max_steps, 1)
+    # fast_dev_run=N makes Lightning run exactly N steps: resolve the stages against that.
+    max_steps = cfg.trainer.fast_dev_run or cfg.trainer.max_steps
     try:
         schedule = TrainingSchedule(cfg.schedule, max_steps)
     except ValueError as exc:

@@ -34,7 +34,8 @@ def lr_factor(step: int, peak: float, cfg: OptimConfig, schedule: TrainingSchedu
     warmup = schedule.warmup_steps(stage, cfg.warmup_steps, cfg.warmup_ratio)
     if local < warmup:
         return (local + 1) / warmup
-    progress = min(1.0, (local - warmup) / max(1, stage.length - warmup))
+    # the stage's last step reaches min_lr exactly
+    progress = min(1.0, (local - warmup) / max(1, stage.length - warmup - 1))
     floor = min(cfg.min_lr, peak) / peak
     return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
 

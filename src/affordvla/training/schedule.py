@@ -91,7 +91,7 @@ class TrainingSchedule:
     def warmup_steps(self, stage: Stage, warmup_steps: int | None, warmup_ratio: float | None) -> int:
         if warmup_steps is not None:
             return int(warmup_steps)
-        return int(math.ceil((warmup_ratio or 0.0) * stage.length))
+        return int(math.floor((warmup_ratio or 0.0) * stage.length))
 
     def describe(self) -> list[dict]:
         return [s.__dict__ | {"freeze": list(s.freeze)} for s in self.stages]

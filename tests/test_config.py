@@ -1,0 +1,147 @@
+"""Typed configs: composition, loud failures on typos, and consistency checks before any work."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra.errors import ConfigCompositionException, MissingConfigException
+from omegaconf import OmegaConf
+
+from affordvla.config.schema import FitConfig
+from affordvla.config.store import experiment_files
+from affordvla.config.validate import ConfigError, validate
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_default_config_is_typed_and_valid(compose):
+    cfg = compose(scale=False)
+    assert OmegaConf.get_type(cfg) is FitConfig
+    schedule = validate(cfg)
+    assert [s.name for s in schedule.stages] == ["affordance_warmup", "joint"]
+    assert cfg.pooling.name == "topk_st" and cfg.affordance.source == "internal"
+
+
+def test_ablation_pooling_soft_selects_dense_soft_pooling(compose):
+    cfg = compose("experiment=ablation_pooling_soft", scale=False)
+    assert cfg.pooling.name == "soft"
+    assert cfg.affordance.source == "internal"
+    assert cfg.schedule.name == "two_stage"
+    assert cfg.name == "ablation_pooling_soft"
+
+
+@pytest.mark.parametrize(
+    "name, source, schedule, pooling",
+    [
+        ("ablation_pooling_hard", "internal", "two_stage", "hard"),
+        ("ablation_pooling_topk_st", "internal", "two_stage", "topk_st"),
+        ("ablation_training_one_stage_gt", "internal", "one_stage_gt", "topk_st"),
+        ("ablation_training_one_stage_pred", "internal", "one_stage_pred", "topk_st"),
+        ("ablation_integration_a_baseline", "none", "one_stage_pred", None),
+        ("ablation_integration_b_implicit", "implicit", "two_stage", None),
+        ("ablation_integration_c_external", "external", "one_stage_pred", None),
+        ("ablation_integration_d_internal_hard", "internal", "two_stage", "hard"),
+        ("ablation_integration_e_internal_st", "internal", "two_stage", "topk_st"),
+    ],
+)
+def test_ablation_rows_select_their_components(compose, name, source, schedule, pooling):
+    cfg = compose(f"experiment={name}", scale=False)
+    assert cfg.affordance.source == source
+    assert cfg.schedule.name == schedule
+    if pooling:
+        assert cfg.pooling.name == pooling
+
+
+def test_every_paper_ablation_row_has_a_file():
+    names = set(experiment_files())
+    expected = {
+        "ablation_pooling_hard", "ablation_pooling_soft", "ablation_pooling_topk_st",
+        "ablation_training_one_stage_gt", "ablation_training_one_stage_pred", "ablation_training_two_stage",
+        "ablation_integration_a_baseline", "ablation_integration_b_implicit", "ablation_integration_c_external",
+        "ablation_integration_d_internal_hard", "ablation_integration_e_internal_st",
+    }
+    assert expected <= names
+
+
+def test_unknown_experiment_lists_valid_choices(compose):
+    with pytest.raises(MissingConfigException) as err:
+        compose("experiment=ablation_pooling_sofft")
+    msg = str(err.value)
+    assert "ablation_pooling_sofft" in msg and "ablation_pooling_soft" in msg and "ablation_training_two_stage" in msg
+
+
+def test_unknown_group_option_lists_valid_choices(compose):
+    with pytest.raises(MissingConfigException) as err:
+        compose("pooling=sof")
+    msg = str(err.value)
+    assert "hard" in msg and "soft" in msg and "topk_st" in msg
+
+
+def test_unknown_key_fails(compose):
+    with pytest.raises(ConfigCompositionException) as err:
+        compose("pooling.kk=3")
+    assert "pooling.kk" in str(err.value)
+
+
+def test_wrong_type_fails(compose):
+    with pytest.raises(ConfigCompositionException) as err:
+        compose("pooling.k=many")
+    assert "pooling.k" in str(err.value)
+
+
+def test_unknown_key_inside_a_yaml_file_fails(tmp_path, monkeypatch):
+    """A typo inside a group file (not only on the command line) is rejected by the schema."""
+    import shutil
+
+    from affordvla.fit import compose_config
+
+    for sub in ("configs", "experiments", "ablations"):
+        shutil.copytree(ROOT / sub, tmp_path / sub)
+    (tmp_path / "configs" / "pooling" / "typo.yaml").write_text("name: topk_st\nkk: 3\n")
+    monkeypatch.setenv("AFFORDVLA_ROOT", str(tmp_path))
+    with pytest.raises(ConfigCompositionException) as err:
+        compose_config(["pooling=typo"])
+    assert "kk" in str(err.value.__cause__ or err.value)
+
+
+def test_cli_typo_experiment_exits_with_the_list():
+    proc = subprocess.run(
+        [sys.executable, "-m", "affordvla.fit", "experiment=ablation_pooling_sofft"],
+        capture_output=True, text=True, cwd=ROOT, timeout=120,
+    )
+    assert proc.returncode != 0
+    assert "Could not find 'experiment/ablation_pooling_sofft'" in proc.stderr
+    assert "ablation_pooling_soft" in proc.stderr and "synthetic_afford_vla" in proc.stderr
+
+
+@pytest.mark.parametrize(
+    "overrides, needle",
+    [
+        (["pooling=topk_st", "pooling.k=17"], "pooling.k=17 must lie in [1, 16]"),
+        (["optim.warmup_ratio=null", "optim.warmup_steps=50", "trainer.max_steps=100"], "not shorter than stage 'affordance_warmup'"),
+        (["data.mask_keys=[]"], "needs mask keys ['masks']"),
+        (["affordance=external", "affordance.mask_key=external_masks", "schedule=one_stage_pred", "data.mask_keys=[masks]"], "needs mask keys ['external_masks']"),
+        (["affordance=none"], "no affordance head to warm up"),
+        (["pooling.name=mean"], "pooling.name='mean' is not a valid choice; valid choices: hard, soft, topk_st"),
+        (["affordance.source=magic"], "valid choices: external, gt, implicit, internal, none"),
+        (["backbone=qwen3vl_4b", "backbone.pretrained_path=null"], "backbone.pretrained_path"),
+        (["backbone.image.resize_to=[100,100]"], "multiples of patch_size*merge_size=32"),
+        (["schedule.stages.0.pool_with=oracle"], "pool_with='oracle'"),
+        (["schedule.stages.0.freeze=[vlm,brain]"], "unknown freeze targets ['brain']"),
+        (["schedule=two_stage", "schedule.stages.0.fraction=null", "schedule.stages.0.steps=500", "trainer.max_steps=300"], "trainer.max_steps"),
+        (["action_head.hidden_dim=30"], "action_head.hidden_dim=30 must be divisible"),
+    ],
+)
+def test_inconsistent_combinations_fail_with_a_clear_message(compose, overrides, needle):
+    cfg = compose(*overrides)
+    with pytest.raises(ConfigError) as err:
+        validate(cfg)
+    assert needle in str(err.value)
+
+
+def test_baseline_does_not_need_masks(compose):
+    cfg = compose("experiment=ablation_integration_a_baseline", "data.mask_keys=[]")
+    validate(cfg)  # no error: the true baseline uses no masks at all
