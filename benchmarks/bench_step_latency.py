@@ -22,7 +22,7 @@ slow drifts of a shared machine hit both variants alike:
 Usage (repository root)::
 
     PYTHONPATH=src HF_HUB_OFFLINE=1 .venv/bin/python benchmarks/bench_step_latency.py \
-        [--presets tiny small] [--repeats 8] [--warmup 2] [--batch-size 2] [--threads 2] [--out PATH]
+        [--presets tiny small] [--repeats 20] [--warmup 3] [--batch-size 2] [--threads 2] [--out PATH]
 
 See ``benchmarks/README.md`` for how to read the output.
 """
@@ -249,10 +249,11 @@ def bench_preset(preset: str, args) -> tuple[list[Variant], dict]:
     for v in variants:
         v.counter.close()
         for where, counts in (("train step", v.train_passes), ("predict_action", v.infer_passes)):
-            assert all(c == 1 for c in counts), (
-                f"{preset}/{v.name}: vision encoder ran {sorted(set(counts))} times per {where} "
-                f"(over {len(counts)} calls); expected exactly 1"
-            )
+            if any(c != 1 for c in counts):  # explicit raise: survives ``python -O``
+                raise AssertionError(
+                    f"{preset}/{v.name}: vision encoder ran {sorted(set(counts))} times per {where} "
+                    f"(over {len(counts)} calls); expected exactly 1"
+                )
     return variants, info
 
 
@@ -315,8 +316,8 @@ def markdown(records: list[dict], preset_ratios: dict[str, dict]) -> str:
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--presets", nargs="+", choices=list(PRESETS), default=list(PRESETS), help="model presets to benchmark")
-    p.add_argument("--repeats", type=int, default=8, help="measured rounds (each: one train step + one predict_action per variant)")
-    p.add_argument("--warmup", type=int, default=2, help="warm-up rounds excluded from the statistics")
+    p.add_argument("--repeats", type=int, default=20, help="measured rounds (each: one train step + one predict_action per variant)")
+    p.add_argument("--warmup", type=int, default=3, help="warm-up rounds excluded from the statistics")
     p.add_argument("--batch-size", type=int, default=2, help="training batch size (inference always uses B=1)")
     p.add_argument("--threads", type=int, default=2, help="torch.set_num_threads")
     p.add_argument("--seed", type=int, default=0, help="seed for model init and inference noise")
@@ -344,10 +345,11 @@ def main(argv=None) -> int:
         variants, info = bench_preset(preset, args)
         recs = {v.name: variant_record(v) for v in variants}
         records += list(recs.values())
-        preset_ratios[preset] = ratios(recs["baseline"], recs["full"], variants[0], variants[1])
+        by_name = {v.name: v for v in variants}
+        preset_ratios[preset] = ratios(recs["baseline"], recs["full"], by_name["baseline"], by_name["full"])
         info["wall_s"] = round(time.perf_counter() - t0, 2)
         preset_info[preset] = info
-        del variants
+        del variants, by_name
         gc.collect()
         print(f"[bench] preset {preset} done in {info['wall_s']:.1f} s", file=sys.stderr, flush=True)
 

@@ -231,3 +231,14 @@ def test_affordance_embedder() -> None:
     assert logits.grad is not None and emb.w_aff.weight.grad is not None
     r_mask, out_mask = emb.from_mask(features, (torch.rand(b, n) > 0.5).float())
     assert r_mask.shape == (b, llm) and out_mask.weights.shape == (b, n)
+
+
+
+def test_pool_mask_small_object_uses_its_best_covered_patch() -> None:
+    """A mask that covers no patch by half selects the best-covered patch(es), not the whole image."""
+    features = torch.randn(2, 6, 3)
+    mask = torch.tensor([[0.0, 0.3, 0.1, 0.3, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    out = HardRegionPooling().pool_mask(features, mask)
+    assert torch.allclose(out.pooled[0], features[0, [1, 3]].mean(0))
+    assert out.empty.tolist() == [False, True]
+    assert torch.allclose(out.pooled[1], features[1].mean(0))

@@ -98,6 +98,9 @@ class AffordanceConfig:
 
     source: str = "internal"
     mask_key: str = "external_masks"
+    #: ``external`` only: a frozen segmenter (e.g. ``color_prompt``) that produces the masks from
+    #: the images and instruction whenever the batch/observation lacks ``mask_key``
+    segmenter: Optional[str] = None
 
 
 @dataclass

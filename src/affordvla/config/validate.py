@@ -8,7 +8,7 @@ from __future__ import annotations
 from omegaconf import DictConfig
 
 from affordvla.data.datamodule import DATASETS
-from affordvla.models.affordance_source import AFFORDANCE_SOURCES
+from affordvla.models.affordance_source import AFFORDANCE_SOURCES, build_affordance_source
 from affordvla.models.pooling import POOLING
 from affordvla.models.vision_input import VisionInputSpec
 from affordvla.training.schedule import TrainingSchedule
@@ -81,7 +81,13 @@ def validate(cfg: DictConfig) -> TrainingSchedule:
     if head.dim % 4:
         raise ConfigError(f"affordance_head.dim={head.dim} must be divisible by 4 (2D sin-cos position embedding)")
 
-    source = AFFORDANCE_SOURCES.get(cfg.affordance.source)(mask_key=cfg.affordance.mask_key)
+    if cfg.affordance.segmenter is not None:
+        from affordvla.segmenters import SEGMENTERS
+
+        _choice("affordance.segmenter", cfg.affordance.segmenter, SEGMENTERS.names())
+        if cfg.affordance.source != "external":
+            raise ConfigError(f"affordance.segmenter applies to affordance=external only, not affordance={cfg.affordance.source}")
+    source = build_affordance_source(cfg.affordance.source, cfg.affordance.mask_key, cfg.affordance.segmenter)
     n_patches = spec.num_patches
     if cfg.pooling.name == "topk_st" and source.conditions_action and not 1 <= cfg.pooling.k <= n_patches:
         raise ConfigError(

@@ -8,6 +8,7 @@ backbone's outputs into the affordance embeddings r_t^1..r_t^V appended to H_t.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, Mapping
 
 import torch
 
@@ -34,8 +35,13 @@ class AffordanceSource:
     #: batch key of the masks pooled to condition the action head (None: uses predicted logits)
     pooled_mask_key: str | None = None
 
-    def __init__(self, mask_key: str = "external_masks") -> None:
+    def __init__(self, mask_key: str = "external_masks", segmenter=None) -> None:
         self.mask_key = mask_key
+        self.segmenter = segmenter
+
+    def provide_masks(self, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+        """Masks the source makes itself (a frozen external segmenter); ``{}`` by default."""
+        return {}
 
     def required_mask_keys(self, pools_with_gt: bool) -> set[str]:
         """Batch mask keys this source needs; ``pools_with_gt``: some stage pools GT masks."""
@@ -109,9 +115,23 @@ class ExternalAffordance(AffordanceSource):
 
     conditions_action = True
 
-    def __init__(self, mask_key: str = "external_masks") -> None:
-        super().__init__(mask_key)
+    def __init__(self, mask_key: str = "external_masks", segmenter=None) -> None:
+        super().__init__(mask_key, segmenter)
         self.pooled_mask_key = mask_key
+
+    def required_mask_keys(self, pools_with_gt: bool) -> set[str]:
+        return set() if self.segmenter is not None else super().required_mask_keys(pools_with_gt)
+
+    def provide_masks(self, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+        """Run the frozen segmenter on every view when the batch has no ``mask_key`` masks."""
+        if self.segmenter is None or self.mask_key in batch:
+            return {}
+        images = batch["images"]  # [B, V, 3, H, W]
+        masks = torch.stack([
+            torch.stack([torch.as_tensor(self.segmenter(img, text)) for img in views])
+            for views, text in zip(images.cpu(), batch["instruction"])
+        ])
+        return {self.mask_key: masks.float().to(images.device)}
 
 
 @AFFORDANCE_SOURCES.register("gt")
@@ -122,5 +142,12 @@ class OracleAffordance(AffordanceSource):
     pooled_mask_key = "masks"
 
 
-def build_affordance_source(name: str, mask_key: str) -> AffordanceSource:
-    return AFFORDANCE_SOURCES.get(name)(mask_key=mask_key)
+def build_affordance_source(name: str, mask_key: str, segmenter: str | None = None) -> AffordanceSource:
+    seg = None
+    if segmenter is not None:
+        from affordvla.segmenters import SEGMENTERS
+
+        if name != "external":
+            raise ValueError(f"affordance.segmenter={segmenter!r} applies to affordance.source=external only, not {name!r}")
+        seg = SEGMENTERS.get(segmenter)()
+    return AFFORDANCE_SOURCES.get(name)(mask_key=mask_key, segmenter=seg)

@@ -100,6 +100,13 @@ class AffordVLAPolicy(nn.Module):
             raise RuntimeError(f"{len(rest)} parameters belong to no group; extend parameter_groups()")
         return groups
 
+    def mask_keys(self) -> list[str]:
+        """Batch keys holding image-resolution masks [B, V, H, W] that this policy reads."""
+        keys = ["masks"]
+        if self.source.pooled_mask_key and self.source.pooled_mask_key not in keys:
+            keys.append(self.source.pooled_mask_key)
+        return keys
+
     # ----------------------------------------------------------------- forward pieces
     def _affordance(self, enc: BackboneOutput, batch: Mapping[str, Any], pool_with: str):
         b, v = enc.patch_features.shape[:2]
@@ -109,9 +116,8 @@ class AffordVLAPolicy(nn.Module):
             logits = self.affordance_head(
                 enc.aff_states.flatten(0, 1), enc.patch_features.flatten(0, 1), enc.grid
             ).reshape(b, v, *enc.grid)
-        masks = {key: masks_to_patch_grid(batch[key], enc.grid) for key in ("masks", "external_masks") if key in batch}
-        if self.source.pooled_mask_key and self.source.pooled_mask_key not in masks and self.source.pooled_mask_key in batch:
-            masks[self.source.pooled_mask_key] = masks_to_patch_grid(batch[self.source.pooled_mask_key], enc.grid)
+        full = {**{k: batch[k] for k in self.mask_keys() if k in batch}, **self.source.provide_masks(batch)}
+        masks = {key: masks_to_patch_grid(m, enc.grid) for key, m in full.items()}
         cond = self.source.condition(
             self.embedder,
             enc.patch_features,
@@ -179,7 +185,7 @@ class AffordVLAPolicy(nn.Module):
             if images.shape[1] != len(self.view_names):
                 raise ValueError(f"observation has {images.shape[1]} views; the policy was trained on {self.view_names}")
             batch: dict[str, Any] = {"images": images.to(device), "instruction": list(instr)}
-            for key in ("masks", "external_masks"):
+            for key in self.mask_keys():
                 if key in obs:
                     m = torch.as_tensor(obs[key], dtype=torch.float32)
                     batch[key] = (m[None] if single else m).to(device)

@@ -93,10 +93,18 @@ class MaskPooling(nn.Module):
         raise NotImplementedError
 
     def pool_mask(self, features: Tensor, mask: Tensor) -> PoolingOutput:
-        """Pool with a given soft coverage ``mask [B, N]`` in [0, 1]: region mean over patches with
-        ``mask >= 0.5``; no gradient reaches the mask (features still get one). Same for all strategies."""
-        mask = _check_inputs(features, mask, "mask")
-        return _region_mean(features, mask.detach() >= 0.5)
+        """Pool with a given soft coverage ``mask [B, N]`` in [0, 1] (GT or external): region mean over
+        patches with ``mask >= 0.5``; if none reaches 0.5 but some coverage exists, over the
+        best-covered patch(es); an all-zero mask gives the uniform-mean fallback (``empty``). No
+        gradient reaches the mask (features still get one). Same for all strategies."""
+        mask = _check_inputs(features, mask, "mask").detach()
+        selected = mask >= 0.5
+        # A small object may cover no patch by half: take its best-covered patch(es) instead of
+        # falling back to the whole image; only an all-zero mask is "empty".
+        peak = mask.amax(dim=1, keepdim=True)
+        small = ~selected.any(dim=1, keepdim=True) & (peak > 0)
+        selected = torch.where(small, (mask == peak) & (mask > 0), selected)
+        return _region_mean(features, selected)
 
 
 @POOLING.register("hard")
