@@ -22,7 +22,7 @@ slow drifts of a shared machine hit both variants alike:
 Usage (repository root)::
 
     PYTHONPATH=src HF_HUB_OFFLINE=1 .venv/bin/python benchmarks/bench_step_latency.py \
-        [--presets tiny small] [--repeats 20] [--warmup 3] [--batch-size 2] [--threads 2] [--out PATH]
+        [--presets tiny small] [--repeats 20] [--warmup 3] [--batch-size 2] [--threads 2] [--budget-s 120] [--out PATH]
 
 See ``benchmarks/README.md`` for how to read the output.
 """
@@ -45,6 +45,10 @@ from typing import Any, Callable
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+# Idle OpenMP workers sleep instead of spin-waiting. On a small machine shared with other jobs,
+# spinning intra-op threads that get descheduled make small ops 10x slower and very noisy. This
+# must be set before torch is imported; export OMP_WAIT_POLICY=ACTIVE to measure the spinning mode.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 _HERE = Path(__file__).resolve().parent
 _SRC = _HERE.parent / "src"
@@ -72,6 +76,8 @@ VARIANTS: dict[str, list[str]] = {
     "full": ["affordance=internal", "schedule=one_stage_pred", "pooling=topk_st"],
 }
 DEFAULT_OUT = _HERE / "results" / "step_latency.json"
+#: measured rounds always completed before the --budget-s time budget may stop a preset
+MIN_ROUNDS = 5
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -214,7 +220,7 @@ def run_once(v: Variant, batch: dict, observation: dict, record: bool, seed: int
         v.infer_ms.append(ms)
 
 
-def bench_preset(preset: str, args) -> tuple[list[Variant], dict]:
+def bench_preset(preset: str, args, deadline: float) -> tuple[list[Variant], dict]:
     composed = {name: compose(preset, name, args.batch_size) for name in VARIANTS}
     data_cfgs = {name: c[1].data for name, c in composed.items()}
     first = next(iter(data_cfgs.values()))
@@ -237,8 +243,20 @@ def bench_preset(preset: str, args) -> tuple[list[Variant], dict]:
     }
 
     # Warm-up then measured rounds; each round runs every variant once, in alternating order.
+    # Past ``deadline`` (the --budget-s share of this preset) no new round starts once
+    # MIN_ROUNDS measured rounds exist, so a heavily loaded machine cannot stretch the run.
     total = args.warmup + args.repeats
+    min_rounds = min(args.repeats, MIN_ROUNDS)
+    truncated = False
     for r in range(total):
+        if args.budget_s > 0 and r >= args.warmup + min_rounds and time.perf_counter() > deadline:
+            truncated = True
+            print(
+                f"[bench] {preset}: time budget reached, stopping after {r - args.warmup} of {args.repeats} measured rounds",
+                file=sys.stderr,
+                flush=True,
+            )
+            break
         order = variants if r % 2 == 0 else variants[::-1]
         for v in order:
             run_once(v, batch, observation, record=r >= args.warmup, seed=r)
@@ -246,6 +264,8 @@ def bench_preset(preset: str, args) -> tuple[list[Variant], dict]:
         if args.verbose:
             print(f"  [{preset}] round {r + 1}/{total}{' (warm-up)' if r < args.warmup else ''}", file=sys.stderr, flush=True)
 
+    info["measured_rounds"] = len(variants[0].train_ms)
+    info["truncated_by_budget"] = truncated
     for v in variants:
         v.counter.close()
         for where, counts in (("train step", v.train_passes), ("predict_action", v.infer_passes)):
@@ -320,6 +340,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--warmup", type=int, default=3, help="warm-up rounds excluded from the statistics")
     p.add_argument("--batch-size", type=int, default=2, help="training batch size (inference always uses B=1)")
     p.add_argument("--threads", type=int, default=2, help="torch.set_num_threads")
+    p.add_argument(
+        "--budget-s",
+        type=float,
+        default=120.0,
+        help="soft wall-clock budget (s) for all timed rounds, shared among presets; once a preset's share is spent "
+        f"it stops after at least {MIN_ROUNDS} measured rounds (0: no budget)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed for model init and inference noise")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON results path (written atomically)")
     p.add_argument("--verbose", action="store_true", help="progress on stderr")
@@ -327,6 +354,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     for name in ("repeats", "batch_size", "threads"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
+    if args.budget_s < 0:
+        p.error("--budget-s must be >= 0")
     if args.warmup < 0:
         p.error("--warmup must be >= 0")
     args.presets = list(dict.fromkeys(args.presets))  # drop duplicates, keep order
@@ -340,9 +369,12 @@ def main(argv=None) -> int:
     records: list[dict] = []
     preset_ratios: dict[str, dict] = {}
     preset_info: dict[str, dict] = {}
-    for preset in args.presets:
+    budget_end = time.perf_counter() + args.budget_s
+    for k, preset in enumerate(args.presets):
         t0 = time.perf_counter()
-        variants, info = bench_preset(preset, args)
+        # this preset's share of what is left of the budget (unused time passes to later presets)
+        deadline = t0 + max(0.0, budget_end - t0) / (len(args.presets) - k)
+        variants, info = bench_preset(preset, args, deadline)
         recs = {v.name: variant_record(v) for v in variants}
         records += list(recs.values())
         by_name = {v.name: v for v in variants}
@@ -356,9 +388,12 @@ def main(argv=None) -> int:
     wall = time.perf_counter() - t_start
     table = markdown(records, preset_ratios)
     print(table)
+    rounds = ", ".join(
+        f"{p}: {i['measured_rounds']}{' (cut by --budget-s)' if i['truncated_by_budget'] else ''}" for p, i in preset_info.items()
+    )
     print(
-        f"\n{args.repeats} measured rounds after {args.warmup} warm-up, train batch {args.batch_size}, infer B=1, "
-        f"torch threads {torch.get_num_threads()}, wall {wall:.1f} s. All vision-pass counts == 1."
+        f"\nmeasured rounds {rounds} (of --repeats {args.repeats}) after {args.warmup} warm-up; train batch {args.batch_size}, "
+        f"infer B=1, torch threads {torch.get_num_threads()}; wall {wall:.1f} s. All vision-pass counts == 1."
     )
     result = {
         "benchmark": "step_latency",
@@ -367,6 +402,7 @@ def main(argv=None) -> int:
             "presets": args.presets,
             "repeats": args.repeats,
             "warmup": args.warmup,
+            "budget_s": args.budget_s,
             "batch_size": args.batch_size,
             "infer_batch_size": 1,
             "threads": torch.get_num_threads(),
@@ -381,6 +417,7 @@ def main(argv=None) -> int:
             "transformers": __import__("transformers").__version__,
             "platform": platform.platform(),
             "cpu_count": os.cpu_count(),
+            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
         },
         "presets": preset_info,
         "results": records,

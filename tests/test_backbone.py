@@ -19,7 +19,7 @@ from affordvla.models.vision_input import (
     unpatchify_raster,
 )
 
-# A non-square 4x6 patch grid (merge windows 2x3) catches height/width mix-ups; 4+... tokens keep it fast.
+# A non-square 4x6 patch grid (2x3 merge windows, 6 LLM tokens per view) catches height/width mix-ups and is fast.
 RES = (64, 96)
 BB_OVERRIDES = ["backbone=tiny", f"backbone.image.resize_to=[{RES[0]},{RES[1]}]"]
 SHORT = "pick up the red cube"
@@ -284,6 +284,7 @@ def test_padding_does_not_change_a_samples_states(tiny_backbone) -> None:
         first = bb(torch.cat([img_a, img_b]), [SHORT, LONG])
         second = bb(torch.cat([img_b, img_a]), [LONG, SHORT])
     n_alone = int(alone.hidden_mask[0].sum())
+    assert torch.isfinite(first.hidden).all() and torch.isfinite(second.hidden).all()  # pad rows too
     for out, i in [(first, 0), (second, 1)]:
         assert out.hidden.shape[1] > alone.hidden.shape[1] + 10  # the sample really is padded
         assert int(out.hidden_mask[i].sum()) == n_alone

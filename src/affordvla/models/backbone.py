@@ -196,6 +196,8 @@ class Qwen3VLBackbone(nn.Module):
             q = (self.view_embed[:, None, :] + self.aff_queries[None, :, :]).reshape(-1, self.llm_dim)
             embeds = embeds.masked_scatter(is_aff[..., None], q.to(embeds.dtype).repeat(b, 1))
         # One pass: the model runs the vision encoder itself and returns its pre-merger output.
+        # With inputs_embeds, transformers finds the image slots by matching the <|image_pad|>
+        # embedding row and checks that their count equals the number of image features.
         out = self.model.model(
             inputs_embeds=embeds,
             attention_mask=attention_mask,

@@ -32,6 +32,10 @@ def merge_window_to_raster(x: torch.Tensor, grid: tuple[int, int], merge: int) -
 def raster_to_merge_window(x: torch.Tensor, grid: tuple[int, int], merge: int) -> torch.Tensor:
     """Inverse of :func:`merge_window_to_raster`."""
     gh, gw = grid
+    if gh % merge or gw % merge:
+        raise ValueError(f"grid {grid} is not divisible by the merge size {merge}")
+    if x.shape[-2] != gh * gw:
+        raise ValueError(f"expected {gh * gw} patches for grid {grid}, got {x.shape[-2]}")
     lead, c = x.shape[:-2], x.shape[-1]
     x = x.reshape(*lead, gh // merge, merge, gw // merge, merge, c)
     nd = len(lead)
