@@ -21,7 +21,7 @@ slow drifts of a shared machine hit both variants alike:
 
 Usage (repository root)::
 
-    PYTHONPATH=src HF_HUB_OFFLINE=1 .venv/bin/python benchmarks/bench_step_latency.py \
+    make bench     # or: .venv/bin/python benchmarks/bench_step_latency.py \
         [--presets tiny small] [--repeats 20] [--warmup 3] [--batch-size 2] [--threads 2] [--budget-s 120] [--out PATH]
 
 See ``benchmarks/README.md`` for how to read the output.
@@ -51,11 +51,6 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 _HERE = Path(__file__).resolve().parent
-_SRC = _HERE.parent / "src"
-try:  # run from a checkout without PYTHONPATH=src / an editable install
-    import affordvla  # noqa: F401
-except ImportError:  # pragma: no cover - depends on how the script is launched
-    sys.path.insert(0, str(_SRC))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402

@@ -102,7 +102,9 @@ class AffordVLAPolicy(nn.Module):
 
     def mask_keys(self) -> list[str]:
         """Batch keys holding image-resolution masks [B, V, H, W] that this policy reads."""
-        keys = ["masks"]
+        keys = []
+        if self.source.has_head or (self.source.conditions_action and self.source.pooled_mask_key is None):
+            keys.append("masks")  # L_aff targets / GT-pooling stages
         if self.source.pooled_mask_key and self.source.pooled_mask_key not in keys:
             keys.append(self.source.pooled_mask_key)
         return keys
