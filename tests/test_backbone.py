@@ -125,6 +125,17 @@ def test_merge_window_order_explicit_and_inverse() -> None:
 # ---------------------------------------------------------------------------------------------
 
 
+def test_build_image_processor_matches_the_torch_path() -> None:
+    from affordvla.models.vision_input import build_image_processor
+
+    spec = VisionInputSpec(resize_to=(64, 64))
+    img = _pattern_image(64, 64)
+    ref = build_image_processor(spec)(images=[img], return_tensors="pt")
+    pixel_values, grid_thw = patchify(preprocess_images(img[None], spec), spec)
+    assert grid_thw.tolist() == ref["image_grid_thw"].tolist()
+    torch.testing.assert_close(pixel_values, ref["pixel_values"].float(), rtol=0, atol=1e-5)
+
+
 def _qwen_processor(shortest: int, longest: int):
     from transformers.models.qwen2_vl.image_processing_qwen2_vl import Qwen2VLImageProcessor
 
@@ -351,9 +362,8 @@ def test_view_embedding_makes_queries_view_aware(tiny_backbone) -> None:
 
 def test_local_directory_loading_roundtrip(tiny_backbone, tmp_path) -> None:
     src = tiny_backbone
-    src.model.save_pretrained(tmp_path)
-    src.tokenizer.save_pretrained(tmp_path)
-    assert (tmp_path / "config.json").is_file()
+    src.save_pretrained(tmp_path)
+    assert (tmp_path / "config.json").is_file() and (tmp_path / "preprocessor_config.json").is_file()
 
     cfg = compose_config(BB_OVERRIDES)
     cfg.backbone.pretrained_path = str(tmp_path)
@@ -496,3 +506,16 @@ def test_bad_input_raises(tiny_backbone) -> None:
         preprocess_images(torch.zeros(1, 4, 64, 64), VisionInputSpec(resize_to=(64, 64)))
     with pytest.raises(ValueError, match="multiples of patch_size\\*merge_size=32"):
         VisionInputSpec(resize_to=(48, 64))
+
+
+def test_local_folder_with_a_mismatched_processor_is_rejected(tiny_backbone, tmp_path) -> None:
+    import json
+
+    tiny_backbone.save_pretrained(tmp_path)
+    pre = json.loads((tmp_path / "preprocessor_config.json").read_text())
+    pre["patch_size"] = 14
+    (tmp_path / "preprocessor_config.json").write_text(json.dumps(pre))
+    cfg = compose_config(BB_OVERRIDES)
+    cfg.backbone.pretrained_path = str(tmp_path)
+    with pytest.raises(ValueError, match="patch_size=14"):
+        build_backbone(cfg, num_aff_queries=4)

@@ -16,6 +16,7 @@ from affordvla.models.affordance_source import build_affordance_source
 from affordvla.models.backbone import Qwen3VLBackbone, build_qwen3vl_config, load_qwen3vl_local
 from affordvla.models.policy import AffordVLAPolicy
 from affordvla.models.pooling import AffordanceEmbedder, build_pooling
+from affordvla.models.vision_input import check_processor_config
 from affordvla.models.tokenizer import build_offline_tokenizer, load_local_tokenizer, special_token_ids, tokenizer_fingerprint
 
 _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
@@ -25,6 +26,7 @@ def build_backbone(cfg: DictConfig, num_aff_queries: int) -> Qwen3VLBackbone:
     bb = cfg.backbone
     dtype = _DTYPES[bb.dtype]
     if bb.pretrained_path:
+        check_processor_config(bb.pretrained_path, vision_spec(cfg))
         tok = load_local_tokenizer(bb.pretrained_path)
         model = load_qwen3vl_local(bb.pretrained_path, bb.attn_implementation, dtype)
     else:
@@ -174,7 +176,7 @@ def build_trainer(cfg: DictConfig, run_dir: Path, extra_callbacks: tuple = (), c
         log_every_n_steps=t.log_every_n_steps,
         val_check_interval=t.val_check_interval,
         check_val_every_n_epoch=None if t.val_check_interval else 1,
-        limit_val_batches=t.limit_val_batches,
+        limit_val_batches=None if t.limit_val_batches == 1.0 else t.limit_val_batches,
         num_sanity_val_steps=t.num_sanity_val_steps,
         accumulate_grad_batches=t.accumulate_grad_batches,
         gradient_clip_val=t.gradient_clip_val,

@@ -12,6 +12,7 @@ import json
 import logging
 import os
 import sys
+import warnings
 from pathlib import Path
 from typing import Sequence
 
@@ -35,11 +36,27 @@ def compose_config(overrides: Sequence[str] = ()) -> DictConfig:
         return compose("fit", overrides=list(overrides), return_hydra_config=False)
 
 
+class _DropMessages(logging.Filter):
+    def __init__(self, *needles: str) -> None:
+        super().__init__()
+        self.needles = needles
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not any(n in record.getMessage() for n in self.needles)
+
+
+def quiet_third_party() -> None:
+    """Silence known-harmless notices from dependencies (not our own warnings)."""
+    warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*")
+    logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(_DropMessages("litlogger", "LitLogger"))
+
+
 def run(cfg: DictConfig, run_dir: Path | None = None) -> dict:
     """Train with a composed config. Returns final metrics and paths."""
     import lightning as L
     import torch
 
+    quiet_third_party()
     from affordvla.build import build_policy, build_trainer, checkpoint_meta
     from affordvla.data.datamodule import build_datamodule
     from affordvla.training.module import AffordVLAModule

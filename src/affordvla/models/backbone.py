@@ -146,6 +146,15 @@ class Qwen3VLBackbone(nn.Module):
         self._prefix = tokenizer(f"{IM_START}user\n", add_special_tokens=False).input_ids
         self._suffix = tokenizer(f"{IM_END}\n{IM_START}assistant\n", add_special_tokens=False).input_ids
 
+    def save_pretrained(self, path: str | Path) -> None:
+        """Write a complete local Qwen3-VL folder (weights, tokenizer, image processor) that
+        ``backbone.pretrained_path`` loads. The <AFF> queries live in affordvla checkpoints."""
+        from affordvla.models.vision_input import build_image_processor
+
+        self.model.save_pretrained(str(path))
+        self.tokenizer.save_pretrained(str(path))
+        build_image_processor(self.vision).save_pretrained(str(path))
+
     @property
     def language_model(self) -> nn.Module:
         return self.model.model.language_model

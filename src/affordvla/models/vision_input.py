@@ -112,3 +112,47 @@ def unpatchify_raster(rows: torch.Tensor, spec: VisionInputSpec) -> torch.Tensor
     p, t = spec.patch_size, spec.temporal_patch_size
     x = rows.reshape(gh, gw, 3, t, p, p)[:, :, :, 0]  # (gh, gw, C, p, p)
     return x.permute(2, 0, 3, 1, 4).reshape(3, gh * p, gw * p)
+
+
+def build_image_processor(spec: VisionInputSpec):
+    """transformers' Qwen-VL image processor configured like ``spec`` (built offline).
+
+    Saved next to a model by :meth:`Qwen3VLBackbone.save_pretrained`, so a saved folder is a
+    complete local Qwen3-VL snapshot; training itself uses the batched torch path above.
+    """
+    from transformers.models.qwen2_vl.image_processing_qwen2_vl import Qwen2VLImageProcessor
+
+    pixels = spec.resize_to[0] * spec.resize_to[1]
+    return Qwen2VLImageProcessor(
+        patch_size=spec.patch_size,
+        merge_size=spec.merge_size,
+        temporal_patch_size=spec.temporal_patch_size,
+        image_mean=list(spec.image_mean),
+        image_std=list(spec.image_std),
+        size={"shortest_edge": pixels, "longest_edge": pixels},
+    )
+
+
+def check_processor_config(path, spec: VisionInputSpec) -> None:
+    """Fail if a local model folder's ``preprocessor_config.json`` disagrees with ``spec``."""
+    import json
+    from pathlib import Path
+
+    file = Path(path) / "preprocessor_config.json"
+    if not file.is_file():
+        return
+    saved = json.loads(file.read_text())
+    expect = {
+        "patch_size": spec.patch_size,
+        "merge_size": spec.merge_size,
+        "temporal_patch_size": spec.temporal_patch_size,
+        "image_mean": list(spec.image_mean),
+        "image_std": list(spec.image_std),
+    }
+    for key, want in expect.items():
+        have = saved.get(key, want)
+        if (list(have) if isinstance(have, (list, tuple)) else have) != want:
+            raise ValueError(
+                f"{file}: {key}={have!r} but the backbone config expects {want!r}; align backbone.patch_size / "
+                "spatial_merge_size / temporal_patch_size / image.mean / image.std with the model folder"
+            )
