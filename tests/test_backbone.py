@@ -519,3 +519,21 @@ def test_local_folder_with_a_mismatched_processor_is_rejected(tiny_backbone, tmp
     cfg.backbone.pretrained_path = str(tmp_path)
     with pytest.raises(ValueError, match="patch_size=14"):
         build_backbone(cfg, num_aff_queries=4)
+
+
+def test_pre_merger_hook_captures_the_same_features_as_the_model_output(tiny_backbone) -> None:
+    """Older transformers return no ``image_outputs``: the merger pre-hook is the fallback."""
+    bb = tiny_backbone
+    images = _images(1, 2, seed=5)
+    with torch.no_grad():
+        ref = bb(images, [SHORT])
+        assert bb._captured is None  # consumed by forward
+        captured = []
+        h = bb.visual.merger.register_forward_pre_hook(lambda m, a: captured.append(a[0]))
+        try:
+            bb(images, [SHORT])
+        finally:
+            h.remove()
+    gh, gw = bb.vision.grid
+    from_hook = merge_window_to_raster(captured[0].reshape(1, 2, gh * gw, -1), (gh, gw), bb.vision.merge_size)
+    torch.testing.assert_close(from_hook, ref.patch_features, rtol=0, atol=0)

@@ -116,10 +116,12 @@ def test_fast_dev_run_every_experiment_file(compose, tmp_path, name):
 
 
 def test_fit_logs_both_losses_and_checkpoint_carries_config_and_stats(compose, tmp_path):
-    cfg = compose("experiment=ablation_pooling_soft", "trainer.max_steps=4", "trainer.limit_val_batches=1")
+    cfg = compose("experiment=ablation_pooling_soft", "trainer.max_steps=4", "trainer.val_check_interval=4", "trainer.limit_val_batches=1")
     result = run(cfg, tmp_path)
     metrics_csv = (tmp_path / "logs" / "metrics.csv").read_text()
     assert "train/loss_act" in metrics_csv and "train/loss_aff" in metrics_csv
+    for key in ("val/mask_iou", "val/mask_hit", "val/action_mse"):
+        assert 0.0 <= result["metrics"][key] <= (1.0 if "mask" in key else 100.0), key
     ckpt = read_checkpoint(result["checkpoint"])
     meta = ckpt["affordvla"]
     assert meta["config"]["pooling"]["name"] == "soft"

@@ -163,6 +163,8 @@ class DataConfig:
     num_train_samples: int = 512
     num_val_samples: int = 64
     num_objects: int = 3
+    #: (min, max) object size as a fraction of the image side
+    object_size: List[float] = field(default_factory=lambda: [0.2, 0.3])
     episode_end_prob: float = 0.1
     #: mask keys the data provides (subset of what the dataset can give; [] = no masks)
     mask_keys: List[str] = field(default_factory=lambda: ["masks", "external_masks"])

@@ -33,6 +33,7 @@ class SyntheticDataModule(L.LightningDataModule):
             state_dim=action_head.state_dim,
             num_objects=data.num_objects,
             episode_end_prob=data.episode_end_prob,
+            object_size=tuple(data.object_size),
         )
         self.train_set = SyntheticAffordanceDataset(num_samples=data.num_train_samples, seed=data.seed, **common)
         self.val_set = SyntheticAffordanceDataset(num_samples=data.num_val_samples, seed=data.seed + 1_000_003, **common)

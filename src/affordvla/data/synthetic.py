@@ -136,6 +136,8 @@ class SyntheticAffordanceDataset(Dataset):
     With ``num_objects >= 3`` the scene always holds a distractor of the target's colour (other
     shape) and one of the target's shape (other colour); with 2 objects the distractor shares
     one of the two. All (colour, shape) pairs in a scene are distinct and objects do not overlap.
+
+    ``object_size``: (min, max) size of an object as a fraction of the image side.
     """
 
     has_masks = True
@@ -151,6 +153,7 @@ class SyntheticAffordanceDataset(Dataset):
         state_dim: int = 8,
         num_objects: int = 3,
         episode_end_prob: float = 0.1,
+        object_size: tuple[float, float] = HALF_SIZE_RANGE,
         seed: int = 0,
     ) -> None:
         if num_samples < 0:
@@ -169,6 +172,10 @@ class SyntheticAffordanceDataset(Dataset):
             raise ValueError(f"num_objects must be in [1, {MAX_OBJECTS}], got {num_objects}")
         if not 0.0 <= episode_end_prob <= 1.0:
             raise ValueError(f"episode_end_prob must be in [0, 1], got {episode_end_prob}")
+        lo, hi = (float(v) for v in object_size)
+        if not 0.02 <= lo <= hi <= 0.35:
+            raise ValueError(f"object_size={list(object_size)} must satisfy 0.02 <= min <= max <= 0.35 (fraction of the image side)")
+        self.object_size = (lo, hi)
         if seed < 0:
             raise ValueError(f"seed must be >= 0, got {seed}")
         self.num_samples = int(num_samples)
@@ -247,7 +254,7 @@ class SyntheticAffordanceDataset(Dataset):
         combos = [combos[k] for k in order]
         target = int(np.flatnonzero(order == 0)[0])
 
-        centers, half_sizes = self._place(rng, len(combos))
+        centers, half_sizes = self._place(rng, len(combos), self.object_size)
         objects = tuple(
             SceneObject(color=c, shape=s, center=(float(centers[k, 0]), float(centers[k, 1])), half_size=float(half_sizes[k]))
             for k, (c, s) in enumerate(combos)
@@ -264,11 +271,11 @@ class SyntheticAffordanceDataset(Dataset):
         )
 
     @staticmethod
-    def _place(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    def _place(rng: np.random.Generator, n: int, size_range: tuple[float, float] = HALF_SIZE_RANGE) -> tuple[np.ndarray, np.ndarray]:
         """Non-overlapping centres ``[n, 2]`` and half-sizes ``[n]`` (rejection sampling on circumcircles)."""
         margin = 0.03
         for _ in range(100):
-            half = rng.uniform(*HALF_SIZE_RANGE, size=n)
+            half = rng.uniform(*size_range, size=n)
             centers = np.zeros((n, 2))
             ok = True
             for k in range(n):

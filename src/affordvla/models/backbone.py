@@ -17,6 +17,7 @@ Their input embeddings are the learnable ``Q[k] + E[v]`` (shared queries + view 
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -143,8 +144,17 @@ class Qwen3VLBackbone(nn.Module):
             std = model.config.text_config.initializer_range
             self.aff_queries = nn.Parameter(torch.randn(num_aff_queries, self.llm_dim) * std)
             self.view_embed = nn.Parameter(torch.zeros(num_views, self.llm_dim))
+        # transformers releases differ: newer ones return the vision output (pre-merger
+        # ``last_hidden_state``) with the model output; for older ones a pre-hook on the merger
+        # captures the same tensor inside the same forward. Either way: one vision pass.
+        self._captured: torch.Tensor | None = None
+        self.visual.merger.register_forward_pre_hook(self._capture_pre_merger)
+        self._rope_takes_token_types = "mm_token_type_ids" in inspect.signature(model.model.get_rope_index).parameters
         self._prefix = tokenizer(f"{IM_START}user\n", add_special_tokens=False).input_ids
         self._suffix = tokenizer(f"{IM_END}\n{IM_START}assistant\n", add_special_tokens=False).input_ids
+
+    def _capture_pre_merger(self, module: nn.Module, args: tuple) -> None:
+        self._captured = args[0]
 
     def save_pretrained(self, path: str | Path) -> None:
         """Write a complete local Qwen3-VL folder (weights, tokenizer, image processor) that
@@ -196,9 +206,10 @@ class Qwen3VLBackbone(nn.Module):
         input_ids, attention_mask = self.build_input_ids(instructions, device)
         is_image = input_ids == self.ids[IMAGE_PAD]
         mm_token_type_ids = is_image.int()
-        position_ids, _ = self.model.model.get_rope_index(
-            input_ids, mm_token_type_ids=mm_token_type_ids, image_grid_thw=grid_thw, attention_mask=attention_mask
-        )
+        rope_kwargs = dict(image_grid_thw=grid_thw, attention_mask=attention_mask)
+        if self._rope_takes_token_types:
+            rope_kwargs["mm_token_type_ids"] = mm_token_type_ids
+        position_ids, _ = self.model.model.get_rope_index(input_ids, **rope_kwargs)
         embeds = self.model.get_input_embeddings()(input_ids)
         is_aff = input_ids == self.ids[AFF_TOKEN]
         if self.num_aff_queries > 0:
@@ -217,7 +228,12 @@ class Qwen3VLBackbone(nn.Module):
         )
         hidden = out.last_hidden_state
         gh, gw = self.vision.grid
-        patches = out.image_outputs.last_hidden_state.reshape(b, v, gh * gw, self.vis_dim)
+        captured, self._captured = self._captured, None
+        image_outputs = getattr(out, "image_outputs", None)
+        pre_merger = image_outputs.last_hidden_state if image_outputs is not None else captured
+        if pre_merger is None:
+            raise RuntimeError("the vision encoder's pre-merger features were not captured")
+        patches = pre_merger.reshape(b, v, gh * gw, self.vis_dim)
         patches = merge_window_to_raster(patches, (gh, gw), self.vision.merge_size)
         aff_states = None
         if self.num_aff_queries > 0:

@@ -88,6 +88,10 @@ class AffordVLAModule(L.LightningModule):
         if out.logits is not None and out.target_masks is not None:
             self.val_iou.update(torch.sigmoid(out.logits).flatten(), (out.target_masks >= 0.5).long().flatten())
             self.log("val/mask_iou", self.val_iou, batch_size=bs)
+            # pointing accuracy: the highest-logit patch of a view lies on the target (threshold-free)
+            top = out.logits.flatten(2).argmax(-1, keepdim=True)
+            hit = (out.target_masks.flatten(2).gather(2, top).squeeze(-1) > 0).float()
+            self.log("val/mask_hit", hit.mean(), batch_size=bs, sync_dist=True)
         pred = self.policy.predict_action(batch, generator=torch.Generator(device=self.device).manual_seed(batch_idx))["actions"]
         valid = batch["action_mask"].bool() if "action_mask" in batch else torch.ones(pred.shape[:2], dtype=torch.bool, device=pred.device)
         err = ((pred - batch["actions"].float()) ** 2).mean(-1)
