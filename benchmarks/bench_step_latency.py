@@ -60,6 +60,7 @@ from affordvla.config.validate import validate  # noqa: E402
 from affordvla.data.datamodule import build_datamodule  # noqa: E402
 from affordvla.fit import compose_config  # noqa: E402
 from affordvla.training.optim import build_optimizer  # noqa: E402
+from affordvla.training.module import joint_loss  # noqa: E402
 from affordvla.utils.io import atomic_write_text  # noqa: E402
 
 PRESETS: dict[str, list[str]] = {
@@ -182,9 +183,7 @@ def train_step(v: Variant, batch: dict) -> float:
     st = v.stage
     v.optimizer.zero_grad(set_to_none=True)
     out = v.policy(batch, pool_with=st.pool_with, action_grad=st.act_loss_weight > 0)
-    loss = st.act_loss_weight * out.loss_act
-    if out.loss_aff is not None:
-        loss = loss + st.aff_loss_weight * out.loss_aff
+    loss = joint_loss(out, st)
     loss.backward()
     if v.clip > 0:
         torch.nn.utils.clip_grad_norm_([p for g in v.optimizer.param_groups for p in g["params"]], v.clip)

@@ -14,11 +14,19 @@ import torch
 from torchmetrics.classification import BinaryJaccardIndex
 
 from affordvla.config.schema import OptimConfig
-from affordvla.models.policy import AffordVLAPolicy
+from affordvla.models.policy import AffordVLAPolicy, PolicyOutput
 from affordvla.training.optim import build_optimizer
 from affordvla.training.schedule import FREEZABLE, Stage, TrainingSchedule
 
 CHECKPOINT_KEY = "affordvla"
+
+
+def joint_loss(out: PolicyOutput, stage: Stage) -> torch.Tensor:
+    """L_joint = w_act * L_act + w_aff * L_aff with the stage's weights."""
+    loss = stage.act_loss_weight * out.loss_act
+    if out.loss_aff is not None:
+        loss = loss + stage.aff_loss_weight * out.loss_aff
+    return loss
 
 
 class AffordVLAModule(L.LightningModule):
@@ -62,13 +70,11 @@ class AffordVLAModule(L.LightningModule):
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         stage = self.stage
         out = self.policy(batch, pool_with=stage.pool_with, action_grad=stage.act_loss_weight > 0)
-        loss = torch.zeros((), device=self.device)
+        loss = joint_loss(out, stage)
         bs = len(batch["instruction"])
         if out.loss_act is not None:
-            loss = loss + stage.act_loss_weight * out.loss_act
             self.log("train/loss_act", out.loss_act.detach(), prog_bar=True, batch_size=bs)
         if out.loss_aff is not None:
-            loss = loss + stage.aff_loss_weight * out.loss_aff
             self.log("train/loss_aff", out.loss_aff.detach(), prog_bar=True, batch_size=bs)
         if out.conditioning.empty is not None:
             self.log("train/empty_selection", out.conditioning.empty.float().mean(), batch_size=bs)
