@@ -69,6 +69,7 @@ def run(cfg: DictConfig, run_dir: Path | None = None) -> dict:
     torch.set_float32_matmul_precision("high")
 
     datamodule = build_datamodule(cfg.data, cfg.action_head)
+    datamodule.validate()  # the data's start-up pass: every defect named with file/episode/frame
     stats = datamodule.stats()
     atomic_write_text(run_dir / "norm_stats.json", json.dumps(stats, indent=1))
     policy = build_policy(cfg, stats)
@@ -93,10 +94,15 @@ def _hydra_main() -> None:
     def main(cfg: DictConfig) -> None:
         from hydra.core.hydra_config import HydraConfig
 
+        from affordvla.data.lerobot import DatasetFormatError
+
         try:
             result = run(cfg, Path(HydraConfig.get().runtime.output_dir))
         except ConfigError as exc:
             print(f"affordvla.fit: invalid configuration: {exc}", file=sys.stderr)
+            sys.exit(2)
+        except DatasetFormatError as exc:
+            print(f"affordvla.fit: invalid data: {exc}", file=sys.stderr)
             sys.exit(2)
         print(f"[affordvla] finished: {result['run_dir']}  checkpoint: {result['checkpoint']}")
 

@@ -9,7 +9,9 @@ before any model is built.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import List, Optional
+from typing import Dict, List, Optional
+
+from omegaconf import MISSING
 
 
 @dataclass
@@ -151,15 +153,47 @@ class NormalizationConfig:
 
     action: str = "min_max"
     state: str = "min_max"
+    #: ``meta``: read meta/stats.json where it has the key (else compute); ``compute``: from the training frames
+    stats: str = "meta"
     action_identity_dims: List[int] = field(default_factory=lambda: [-1])
     state_identity_dims: List[int] = field(default_factory=list)
+
+
+@dataclass
+class ModalityConfig:
+    """Which dataset column is which modality (LeRobot datasets). ``cameras``: view name ->
+    camera feature key, for every name in ``data.views``. ``masks``: batch mask key -> parquet
+    column prefix (``<prefix>.<view>`` holds mask PNG paths relative to the mask root)."""
+
+    cameras: Dict[str, str] = field(default_factory=dict)
+    state: str = "observation.state"
+    action: str = "action"
+    masks: Dict[str, str] = field(default_factory=lambda: {"masks": "affordance_mask", "external_masks": "affordance_mask"})
+
+
+@dataclass
+class DatasetSourceConfig:
+    """One LeRobot dataset of a mixture; ``weight`` is its share of the samples drawn."""
+
+    root: str = MISSING
+    weight: float = 1.0
+    mask_root: Optional[str] = None  # default: <root>/affordance_masks
 
 
 @dataclass
 class DataConfig:
     name: str = "synthetic"
     views: List[str] = field(default_factory=lambda: ["primary", "wrist"])
-    image_size: int = 128
+    #: synthetic: render size; lerobot: frames and masks are resized to this square size (null: native)
+    image_size: Optional[int] = 128
+    sources: List[DatasetSourceConfig] = field(default_factory=list)
+    modality: ModalityConfig = field(default_factory=ModalityConfig)
+    #: fraction of episodes held out for validation (lerobot), seeded
+    val_fraction: float = 0.1
+    #: drop frames that fail validation (NaN/inf, bad mask) instead of failing; the count is logged
+    skip_bad_frames: bool = False
+    #: the start-up validation pass opens every mask PNG header and checks video frame counts
+    check_files: bool = True
     num_train_samples: int = 512
     num_val_samples: int = 64
     num_objects: int = 3

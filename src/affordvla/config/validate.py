@@ -130,4 +130,35 @@ def validate(cfg: DictConfig) -> TrainingSchedule:
         )
     if len(cfg.data.views) < 1:
         raise ConfigError("data.views must name at least one camera view")
+    _validate_data(cfg.data)
     return schedule
+
+
+def _validate_data(data: DictConfig) -> None:
+    _choice("data.normalization.stats", data.normalization.stats, ("meta", "compute"))
+    for key in ("action", "state"):
+        _choice(f"data.normalization.{key}", data.normalization[key], ("min_max", "mean_std", "identity"))
+    if not 0.0 <= data.val_fraction < 1.0:
+        raise ConfigError(f"data.val_fraction={data.val_fraction} must lie in [0, 1)")
+    if data.name != "lerobot":
+        if data.image_size is None:
+            raise ConfigError(f"data={data.name} renders images and needs data.image_size (an int)")
+        return
+    if not data.sources:
+        raise ConfigError("data=lerobot needs data.sources, e.g. data.sources='[{root: /path/to/dataset}]'")
+    from pathlib import Path
+
+    for i, src in enumerate(data.sources):
+        if not Path(src.root).is_dir():
+            raise ConfigError(f"data.sources[{i}].root={src.root!r} is not a directory")
+        if src.weight <= 0:
+            raise ConfigError(f"data.sources[{i}].weight={src.weight} must be > 0")
+    missing = [v for v in data.views if v not in data.modality.cameras]
+    if missing:
+        raise ConfigError(
+            f"data.views {missing} have no camera in data.modality.cameras ({dict(data.modality.cameras)}); "
+            f"set data.modality.cameras.{missing[0]}=<camera feature key>"
+        )
+    unmapped = [k for k in data.mask_keys if k not in data.modality.masks]
+    if unmapped:
+        raise ConfigError(f"data.mask_keys {unmapped} have no column prefix in data.modality.masks ({dict(data.modality.masks)})")

@@ -7,11 +7,14 @@ import torch
 from torch.utils.data import DataLoader
 
 from affordvla.config.schema import ActionHeadConfig, DataConfig
+import logging
+
 from affordvla.data.batch import collate_batch
 from affordvla.data.synthetic import SyntheticAffordanceDataset
 from affordvla.registry import Registry
 
 DATASETS: Registry[L.LightningDataModule] = Registry("dataset")
+log = logging.getLogger("affordvla.data")
 
 
 @DATASETS.register("synthetic")
@@ -44,6 +47,9 @@ class SyntheticDataModule(L.LightningDataModule):
         names = list(self.train_set.view_names)
         if names != list(data.views):
             raise ValueError(f"data.views={list(data.views)} but the synthetic dataset renders views {names}")
+
+    def validate(self) -> None:
+        """Generated data is valid by construction."""
 
     def stats(self) -> dict[str, dict[str, list[float]]]:
         """Normalisation stats from the training split: {"state": {...}, "action": {...}}."""
@@ -78,6 +84,111 @@ class SyntheticDataModule(L.LightningDataModule):
 
     def val_dataloader(self) -> DataLoader:
         return self._loader(self.val_set, self.cfg.val_batch_size, shuffle=False)
+
+
+@DATASETS.register("lerobot")
+class LeRobotDataModule(L.LightningDataModule):
+    """One or more LeRobot datasets (``data.sources``), split by episode, mixed by weight.
+
+    :meth:`validate` is the start-up pass (``fit`` runs it before building the model): schema,
+    dims, NaN/inf, empty episodes, mask columns and files, video frame counts. Frame-level
+    problems fail the run unless ``data.skip_bad_frames``; then the skipped count is logged.
+    """
+
+    mask_keys = ("masks", "external_masks")
+
+    def __init__(self, data: DataConfig, action_head: ActionHeadConfig) -> None:
+        super().__init__()
+        from affordvla.data.lerobot import DatasetFormatError, LeRobotReader
+        from affordvla.data.lerobot_dataset import split_episodes
+
+        if not data.sources:
+            raise DatasetFormatError("data.sources is empty; add data.sources=[{root: /path/to/lerobot/dataset}]")
+        self.cfg, self.action_cfg = data, action_head
+        self.readers = []
+        for i, src in enumerate(data.sources):
+            if src.weight <= 0:
+                raise DatasetFormatError(f"data.sources[{i}].weight={src.weight} must be > 0")
+            self.readers.append(LeRobotReader(src.root))
+        self.reports = None
+        self.splits = [split_episodes([e.index for e in r.episodes], data.val_fraction, data.seed + i) for i, r in enumerate(self.readers)]
+        self._built: tuple | None = None
+
+    def validate(self) -> None:
+        from affordvla.data.lerobot_dataset import validate_source
+
+        if self.reports is not None:
+            return
+        reports = []
+        for reader, src in zip(self.readers, self.cfg.sources):
+            rep = validate_source(reader, src, self.cfg.modality, self.cfg.views, self.cfg.mask_keys,
+                                  action_dim=self.action_cfg.action_dim, state_dim=self.action_cfg.state_dim,
+                                  check_files=self.cfg.check_files)
+            rep.raise_if_failed(self.cfg.skip_bad_frames)
+            if rep.bad_rows:
+                log.warning("%s: skipping %d bad frames (data.skip_bad_frames=true): %s", reader.root, len(rep.bad_rows),
+                            "; ".join(str(p) for p in rep.problems[:3]))
+            reports.append(rep)
+        self.reports = reports
+
+    def _datasets(self):
+        from affordvla.data.lerobot_dataset import LeRobotChunkDataset
+
+        self.validate()
+        if self._built is None:
+            train, val = [], []
+            for reader, src, (tr, va), rep in zip(self.readers, self.cfg.sources, self.splits, self.reports):
+                kw = dict(chunk_size=self.action_cfg.chunk_size, mask_keys=self.cfg.mask_keys, image_size=self.cfg.image_size,
+                          exclude_rows=rep.bad_rows)
+                train.append(LeRobotChunkDataset(reader, src, self.cfg.modality, self.cfg.views, tr, **kw))
+                val.append(LeRobotChunkDataset(reader, src, self.cfg.modality, self.cfg.views, va, **kw))
+            self._built = (train, val)
+        return self._built
+
+    def stats(self) -> dict[str, dict[str, list[float]]]:
+        from affordvla.data.lerobot_dataset import combine_stats, source_stats
+
+        train, _ = self._datasets()
+        out = {}
+        for name, key in (("state", self.cfg.modality.state), ("action", self.cfg.modality.action)):
+            parts = []
+            for reader, ds in zip(self.readers, train):
+                st, where = source_stats(reader, key, ds.rows, self.cfg.normalization.stats)
+                log.info("%s: %s stats %s", reader.root, key, where)
+                parts.append((st, len(ds)))
+            out[name] = combine_stats(parts)
+        return out
+
+    def _collate(self, samples: list[dict]) -> dict:
+        return collate_batch(samples)
+
+    def train_dataloader(self) -> DataLoader:
+        from torch.utils.data import ConcatDataset, WeightedRandomSampler
+
+        train, _ = self._datasets()
+        gen = torch.Generator().manual_seed(self.cfg.seed)
+        if len(train) == 1:
+            dataset, sampler, shuffle = train[0], None, True
+        else:
+            dataset = ConcatDataset(train)
+            total = sum(s.weight for s in self.cfg.sources)
+            weights = torch.cat([torch.full((len(ds),), src.weight / total / max(len(ds), 1)) for ds, src in zip(train, self.cfg.sources)])
+            sampler, shuffle = WeightedRandomSampler(weights, num_samples=len(dataset), replacement=True, generator=gen), False
+        if len(dataset) == 0:
+            from affordvla.data.lerobot import DatasetFormatError
+
+            raise DatasetFormatError("no training frames left after the episode split / skipping")
+        return DataLoader(dataset, batch_size=self.cfg.batch_size, shuffle=shuffle, sampler=sampler,
+                          generator=gen if shuffle else None, num_workers=self.cfg.num_workers, collate_fn=self._collate,
+                          drop_last=len(dataset) >= self.cfg.batch_size, persistent_workers=self.cfg.num_workers > 0)
+
+    def val_dataloader(self) -> DataLoader:
+        from torch.utils.data import ConcatDataset
+
+        _, val = self._datasets()
+        dataset = ConcatDataset(val)
+        return DataLoader(dataset, batch_size=self.cfg.val_batch_size, shuffle=False, num_workers=self.cfg.num_workers,
+                          collate_fn=self._collate, persistent_workers=self.cfg.num_workers > 0)
 
 
 def build_datamodule(data: DataConfig, action_head: ActionHeadConfig) -> L.LightningDataModule:

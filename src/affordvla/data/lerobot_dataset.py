@@ -1,0 +1,332 @@
+"""A LeRobot dataset as model samples: views, state, an H-step action chunk, task text, masks.
+
+:class:`LeRobotChunkDataset` maps one LeRobot dataset (any codebase the reader supports) and a
+:class:`~affordvla.config.schema.ModalityConfig` to the plain batch dicts the policy consumes
+(see :mod:`affordvla.data.batch`). Action chunks never cross an episode end: steps past it repeat
+the last valid action and are False in ``action_mask``. :func:`validate_source` is the start-up
+pass: every problem is reported with its file, episode and frame, before any training.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from PIL import Image
+from torch.utils.data import Dataset
+
+from affordvla.config.schema import DatasetSourceConfig, ModalityConfig
+from affordvla.data.lerobot import DatasetFormatError, LeRobotReader
+from affordvla.data.normalize import stats_from_arrays
+
+log = logging.getLogger("affordvla.data")
+
+DEFAULT_MASK_ROOT = "affordance_masks"
+MAX_REPORTED = 20
+
+
+def mask_root_of(source: DatasetSourceConfig) -> Path:
+    root = Path(source.root)
+    if source.mask_root is None:
+        return root / DEFAULT_MASK_ROOT
+    m = Path(source.mask_root)
+    return m if m.is_absolute() else root / m
+
+
+@dataclass
+class Problem:
+    """One defect found in a dataset; ``str()`` says where and how to fix it."""
+
+    what: str
+    file: str | None = None
+    episode: int | None = None
+    frame: int | None = None
+    fix: str = ""
+
+    def __str__(self) -> str:
+        where = ", ".join(
+            x for x in (self.file and f"file {self.file}", self.episode is not None and f"episode {self.episode}",
+                        self.frame is not None and f"frame {self.frame}") if x
+        )
+        return f"{self.what}" + (f" ({where})" if where else "") + (f"; {self.fix}" if self.fix else "")
+
+
+@dataclass
+class ValidationReport:
+    root: str
+    problems: list[Problem] = field(default_factory=list)
+    bad_rows: set[int] = field(default_factory=set)  # rows a frame-level problem makes unusable
+    fatal: bool = False  # a dataset-level problem no skipping can fix
+
+    def raise_if_failed(self, skip_bad_frames: bool) -> None:
+        if not self.problems or (skip_bad_frames and not self.fatal):
+            return
+        shown = "\n  - ".join(str(p) for p in self.problems[:MAX_REPORTED])
+        more = f"\n  ... and {len(self.problems) - MAX_REPORTED} more" if len(self.problems) > MAX_REPORTED else ""
+        hint = "" if self.fatal else "\n(set data.skip_bad_frames=true to drop the bad frames instead; the count is logged)"
+        raise DatasetFormatError(f"dataset {self.root} failed validation:\n  - {shown}{more}{hint}")
+
+
+def _mask_columns(reader: LeRobotReader, modality: ModalityConfig, views: Sequence[str], mask_keys: Sequence[str]) -> dict[str, list[str]]:
+    return {key: [f"{modality.masks[key]}.{v}" for v in views] for key in mask_keys}
+
+
+def validate_source(
+    reader: LeRobotReader,
+    source: DatasetSourceConfig,
+    modality: ModalityConfig,
+    views: Sequence[str],
+    mask_keys: Sequence[str],
+    *,
+    action_dim: int,
+    state_dim: int,
+    check_files: bool = True,
+) -> ValidationReport:
+    """Check one dataset against the config; frame-level problems mark rows in ``bad_rows``."""
+    rep = ValidationReport(str(reader.root))
+    info = str(reader.root / "meta" / "info.json")
+
+    def fatal(what: str, fix: str, file: str | None = info) -> None:
+        rep.problems.append(Problem(what, file=file, fix=fix))
+        rep.fatal = True
+
+    columns = set(reader.columns())
+    for view in views:
+        if view not in modality.cameras:
+            fatal(f"data.views has {view!r} but data.modality.cameras maps only {sorted(modality.cameras)}",
+                  "add data.modality.cameras." + view + "=<camera key>", None)
+        elif modality.cameras[view] not in reader.camera_keys:
+            fatal(f"camera {modality.cameras[view]!r} (view {view!r}) is not in the dataset; it has {reader.camera_keys}",
+                  f"set data.modality.cameras.{view} to one of them")
+    for key, want, cfg_key in ((modality.state, state_dim, "action_head.state_dim"), (modality.action, action_dim, "action_head.action_dim")):
+        if key not in reader.features or key not in columns:
+            fatal(f"column {key!r} is missing (columns: {sorted(columns)})", "set data.modality.state / data.modality.action")
+            continue
+        shape = list(reader.features[key].get("shape", []))
+        dim = int(shape[0]) if shape else 1
+        if dim != want:
+            fatal(f"{key!r} has {dim} dims but {cfg_key}={want}", f"set {cfg_key}={dim}")
+    if reader.num_episodes == 0:
+        fatal("the dataset has no episodes", "record or convert episodes first")
+    for ep in reader.episodes:
+        if ep.length <= 0:
+            fatal(f"episode {ep.index} is empty", "delete it or re-record it", None)
+    for key, cols in _mask_columns(reader, modality, views, mask_keys).items():
+        for col in cols:
+            if col not in columns:
+                fatal(f"mask column {col!r} (batch key {key!r}) is missing",
+                      f"run: python -m affordvla.annotate dataset={reader.root} segmenter=<name>, or remove {key!r} from data.mask_keys")
+    if rep.fatal:
+        return rep
+
+    ep_of_row = np.repeat([e.index for e in reader.episodes], [e.length for e in reader.episodes])
+    frame_of_row = reader.column("frame_index") if "frame_index" in columns else np.concatenate([np.arange(e.length) for e in reader.episodes])
+    for key in (modality.state, modality.action):
+        values = np.asarray(reader.column(key), dtype=np.float64).reshape(reader.num_frames, -1)
+        bad = np.flatnonzero(~np.isfinite(values).all(axis=1))
+        for row in bad:
+            rep.problems.append(Problem(f"{key} has NaN/inf", episode=int(ep_of_row[row]), frame=int(frame_of_row[row]),
+                                        fix="clean or drop the frame"))
+        rep.bad_rows.update(int(r) for r in bad)
+    if not check_files:
+        return rep
+    mroot = mask_root_of(source)
+    sizes = {v: tuple(reader.features[modality.cameras[v]].get("shape", [0, 0])[:2]) for v in views}
+    seen: set[str] = set()
+    for key, cols in _mask_columns(reader, modality, views, mask_keys).items():
+        for view, col in zip(views, cols):
+            if col in seen:
+                continue
+            seen.add(col)
+            paths = reader.column(col)
+            for row, rel in enumerate(paths):
+                if not rel:
+                    continue
+                path = mroot / str(rel)
+                problem = _check_mask_file(path, sizes[view])
+                if problem:
+                    rep.problems.append(Problem(problem, file=str(path), episode=int(ep_of_row[row]), frame=int(frame_of_row[row]),
+                                                fix="re-run python -m affordvla.annotate (it redoes missing or bad masks)"))
+                    rep.bad_rows.add(row)
+    video_problems = getattr(reader, "check_videos", None)
+    if callable(video_problems):
+        for msg in video_problems():
+            rep.problems.append(Problem(str(msg), fix="re-encode the video or re-record the episode"))
+            rep.fatal = True
+    return rep
+
+
+def _check_mask_file(path: Path, frame_hw: tuple[int, int]) -> str | None:
+    if not path.is_file():
+        return "mask file is missing"
+    try:
+        with Image.open(path) as im:
+            w, h = im.size
+    except Exception as exc:  # noqa: BLE001 - any decoder failure is a bad file
+        return f"mask file is unreadable ({type(exc).__name__}: {exc})"
+    if frame_hw and all(frame_hw) and (h, w) != tuple(frame_hw):
+        return f"mask is {h}x{w} but the frame is {frame_hw[0]}x{frame_hw[1]}"
+    return None
+
+
+def _resize(x: torch.Tensor, size: int | None, mode: str) -> torch.Tensor:
+    """``x`` [C, H, W] -> [C, size, size] (``None``: unchanged)."""
+    if size is None or tuple(x.shape[-2:]) == (size, size):
+        return x
+    if mode == "nearest":
+        return F.interpolate(x[None].float(), size=(size, size), mode="nearest")[0].to(x.dtype)
+    y = F.interpolate(x[None].float(), size=(size, size), mode="bilinear", align_corners=False, antialias=True)[0]
+    return y.round().clamp(0, 255).to(torch.uint8)
+
+
+class LeRobotChunkDataset(Dataset):
+    """Samples of one LeRobot dataset over a subset of its episodes.
+
+    Item: ``images`` uint8 [V, 3, S, S], ``instruction`` str, ``state`` float32 [S_dim],
+    ``actions`` float32 [H, D], ``action_mask`` bool [H], per mask key float32 [V, S, S] in {0, 1},
+    ``mask_valid`` bool [V] (a frame whose mask path is empty has no mask), ``index`` (global row).
+    """
+
+    def __init__(
+        self,
+        reader: LeRobotReader,
+        source: DatasetSourceConfig,
+        modality: ModalityConfig,
+        views: Sequence[str],
+        episodes: Sequence[int],
+        *,
+        chunk_size: int,
+        mask_keys: Sequence[str] = (),
+        image_size: int | None = None,
+        exclude_rows: set[int] | frozenset[int] = frozenset(),
+    ) -> None:
+        self.reader = reader
+        self.root = Path(source.root)
+        self.mask_root = mask_root_of(source)
+        self.modality = modality
+        self.views = list(views)
+        self.cameras = [modality.cameras[v] for v in self.views]
+        self.chunk_size = int(chunk_size)
+        self.mask_keys = list(mask_keys)
+        self.image_size = image_size
+        by_index = {e.index: e for e in reader.episodes}
+        missing = [e for e in episodes if e not in by_index]
+        if missing:
+            raise DatasetFormatError(f"{reader.root}: no episodes {missing}")
+        rows, ends = [], []
+        for e in sorted(episodes):
+            ep = by_index[e]
+            r = np.arange(ep.start, ep.start + ep.length)
+            rows.append(r)
+            ends.append(np.full(ep.length, ep.start + ep.length))
+        rows_arr = np.concatenate(rows) if rows else np.zeros(0, dtype=np.int64)
+        ends_arr = np.concatenate(ends) if ends else np.zeros(0, dtype=np.int64)
+        keep = np.array([r not in exclude_rows for r in rows_arr], dtype=bool) if exclude_rows else np.ones(len(rows_arr), bool)
+        self.skipped = int((~keep).sum())
+        self.rows, self.episode_end = rows_arr[keep], ends_arr[keep]
+        self.state = np.asarray(reader.column(modality.state), dtype=np.float32).reshape(reader.num_frames, -1)
+        self.action = np.asarray(reader.column(modality.action), dtype=np.float32).reshape(reader.num_frames, -1)
+        self.tasks = reader.task_index_column()
+        self.mask_paths = {
+            key: [reader.column(f"{modality.masks[key]}.{v}") for v in self.views] for key in self.mask_keys
+        }
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def _mask(self, key: str, v: int, row: int, hw: tuple[int, int]) -> tuple[np.ndarray, bool]:
+        rel = self.mask_paths[key][v][row]
+        if not rel:
+            return np.zeros(hw, dtype=np.float32), False
+        path = self.mask_root / str(rel)
+        try:
+            with Image.open(path) as im:
+                arr = np.asarray(im.convert("L"))
+        except FileNotFoundError:
+            raise DatasetFormatError(f"mask file {path} is missing (row {row}); re-run python -m affordvla.annotate") from None
+        except Exception as exc:  # noqa: BLE001
+            raise DatasetFormatError(f"mask file {path} is unreadable ({exc}); re-run python -m affordvla.annotate") from None
+        if arr.shape != hw:
+            raise DatasetFormatError(f"mask {path} is {arr.shape[0]}x{arr.shape[1]} but its frame is {hw[0]}x{hw[1]}")
+        return (arr > 127).astype(np.float32), True
+
+    def __getitem__(self, i: int) -> dict:
+        row = int(self.rows[i])
+        end = int(self.episode_end[i])
+        images = []
+        for cam in self.cameras:
+            frame = self.reader.frames(cam, [row])[0]  # [H, W, 3]
+            images.append(_resize(torch.from_numpy(np.ascontiguousarray(frame)).permute(2, 0, 1), self.image_size, "bilinear"))
+        last = min(row + self.chunk_size, end)
+        chunk = self.action[row:last]
+        pad = self.chunk_size - len(chunk)
+        if pad:
+            chunk = np.concatenate([chunk, np.repeat(chunk[-1:], pad, axis=0)])
+        item = {
+            "images": torch.stack(images),
+            "instruction": self.reader.tasks[int(self.tasks[row])],
+            "state": torch.from_numpy(self.state[row].copy()),
+            "actions": torch.from_numpy(np.ascontiguousarray(chunk)),
+            "action_mask": torch.arange(self.chunk_size) < (last - row),
+            "index": torch.tensor(row, dtype=torch.int64),
+        }
+        if self.mask_keys:
+            valid = np.ones(len(self.views), dtype=bool)
+            for key in self.mask_keys:
+                masks = []
+                for v, cam in enumerate(self.cameras):
+                    shape = self.reader.features[cam].get("shape", [0, 0])
+                    m, ok = self._mask(key, v, row, (int(shape[0]), int(shape[1])))
+                    valid[v] &= ok
+                    masks.append(_resize(torch.from_numpy(m)[None], self.image_size, "nearest")[0])
+                item[key] = torch.stack(masks)
+            item["mask_valid"] = torch.from_numpy(valid)
+        return item
+
+
+def split_episodes(episodes: Sequence[int], val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
+    """Seeded split by episode: (train, val); val gets round(fraction * n) episodes, at least one
+    when the fraction is positive and there are two or more episodes."""
+    eps = sorted(episodes)
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"data.val_fraction={val_fraction} must lie in [0, 1)")
+    n_val = 0 if val_fraction == 0 or len(eps) < 2 else max(1, round(val_fraction * len(eps)))
+    order = np.random.default_rng(seed).permutation(len(eps))
+    val = sorted(eps[i] for i in order[:n_val])
+    train = [e for e in eps if e not in set(val)]
+    return train, val
+
+
+def combine_stats(parts: list[tuple[dict[str, list[float]], int]]) -> dict[str, list[float]]:
+    """Pool per-source stats (min of mins, max of maxes, count-weighted mean and variance)."""
+    if len(parts) == 1:
+        return parts[0][0]
+    n = np.array([c for _, c in parts], dtype=np.float64)
+    mins = np.array([p["min"] for p, _ in parts])
+    maxs = np.array([p["max"] for p, _ in parts])
+    means = np.array([p["mean"] for p, _ in parts])
+    stds = np.array([p["std"] for p, _ in parts])
+    w = (n / n.sum())[:, None]
+    mean = (w * means).sum(0)
+    var = (w * (stds**2 + (means - mean) ** 2)).sum(0)
+    return {"min": mins.min(0).tolist(), "max": maxs.max(0).tolist(), "mean": mean.tolist(), "std": np.sqrt(var).tolist()}
+
+
+def source_stats(reader: LeRobotReader, key: str, rows: np.ndarray, mode: str) -> tuple[dict[str, list[float]], str]:
+    """Stats of ``key`` for normalisation: from meta/stats.json (``mode="meta"``, when it has the
+    key with min/max/mean/std) or computed over ``rows``. Returns (stats, where they came from)."""
+    if mode not in ("meta", "compute"):
+        raise ValueError(f"data.normalization.stats={mode!r}; valid: meta, compute")
+    meta = (reader.stats or {}).get(key) if mode == "meta" else None
+    if meta and all(s in meta for s in ("min", "max", "mean", "std")):
+        return {s: [float(x) for x in np.ravel(meta[s])] for s in ("min", "max", "mean", "std")}, "meta/stats.json"
+    values = np.asarray(reader.column(key), dtype=np.float64).reshape(reader.num_frames, -1)[rows]
+    if not len(values) or not math.isfinite(float(values.sum())):
+        raise DatasetFormatError(f"{reader.root}: cannot compute stats of {key!r} over {len(values)} frames (empty or non-finite)")
+    return stats_from_arrays(values), "computed"

@@ -1,0 +1,50 @@
+"""``python -m affordvla.validate [fit overrides]``: check a config and its data without training.
+
+Runs exactly the checks ``affordvla.fit`` runs first: the typed config, cross-field consistency,
+and the data's start-up pass (schema, dims, NaN/inf, empty episodes, mask columns and files,
+video frame counts). Prints a summary; exit code 0 when valid, 2 otherwise.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from affordvla.config.validate import ConfigError, validate
+from affordvla.fit import compose_config
+
+
+def check(overrides: list[str]) -> str:
+    """Validate; returns the summary text or raises ConfigError / DatasetFormatError."""
+    from affordvla.data.datamodule import build_datamodule
+
+    cfg = compose_config(overrides)
+    schedule = validate(cfg)
+    dm = build_datamodule(cfg.data, cfg.action_head)
+    dm.validate()
+    lines = [f"config ok: experiment name {cfg.name!r}, schedule " + ", ".join(f"{s.name}[{s.start}:{s.end}]" for s in schedule.stages)]
+    for reader, (train, val), rep in zip(getattr(dm, "readers", []), getattr(dm, "splits", []), getattr(dm, "reports", []) or []):
+        lines.append(
+            f"data ok: {reader.root} (codebase {reader.version}, {reader.num_episodes} episodes, {reader.num_frames} frames, "
+            f"{reader.fps:g} fps); train/val episodes {len(train)}/{len(val)}; bad frames skipped: {len(rep.bad_rows)}"
+        )
+    if cfg.data.name != "lerobot":
+        lines.append(f"data ok: {cfg.data.name} (generated)")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from hydra.errors import HydraException
+
+    from affordvla.data.lerobot import DatasetFormatError
+
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        print(check(argv))
+    except (ConfigError, DatasetFormatError, HydraException) as exc:
+        print(f"affordvla.validate: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
