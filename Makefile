@@ -8,7 +8,7 @@ export TRANSFORMERS_OFFLINE := 1
 export WANDB_MODE ?= offline
 export TOKENIZERS_PARALLELISM := false
 
-.PHONY: setup test test-all demo bench clean
+.PHONY: setup test test-all demo bench bench-loader lerobot-venv clean
 
 setup: $(STAMP)
 
@@ -31,6 +31,13 @@ demo: setup
 
 bench: setup
 	$(PY) benchmarks/bench_step_latency.py
+
+# LeRobot itself, in a side venv (it cannot share .venv): interop tests and the loader benchmark
+lerobot-venv:
+	bash tools/setup_lerobot_venv.sh
+
+bench-loader: setup lerobot-venv
+	$(PY) benchmarks/bench_loader.py
 
 clean:
 	rm -rf $(VENV) runs outputs .pytest_cache

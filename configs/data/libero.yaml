@@ -8,9 +8,7 @@ image_size: 224
 sources:
   - root: ${oc.env:AFFORDVLA_LIBERO_ROOT,???}
 modality:
-  cameras:
-    primary: observation.images.image
-    wrist: observation.images.wrist_image
+  cameras: [observation.images.image, observation.images.wrist_image]   # primary, wrist
   state: observation.state
   action: action
 val_fraction: 0.02

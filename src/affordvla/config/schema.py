@@ -161,11 +161,11 @@ class NormalizationConfig:
 
 @dataclass
 class ModalityConfig:
-    """Which dataset column is which modality (LeRobot datasets). ``cameras``: view name ->
-    camera feature key, for every name in ``data.views``. ``masks``: batch mask key -> parquet
+    """Which dataset column is which modality (LeRobot datasets). ``cameras``: the camera feature
+    key of each view in ``data.views``, in the same order. ``masks``: batch mask key -> parquet
     column prefix (``<prefix>.<view>`` holds mask PNG paths relative to the mask root)."""
 
-    cameras: Dict[str, str] = field(default_factory=dict)
+    cameras: List[str] = field(default_factory=list)
     state: str = "observation.state"
     action: str = "action"
     masks: Dict[str, str] = field(default_factory=lambda: {"masks": "affordance_mask", "external_masks": "affordance_mask"})

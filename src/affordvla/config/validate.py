@@ -153,11 +153,10 @@ def _validate_data(data: DictConfig) -> None:
             raise ConfigError(f"data.sources[{i}].root={src.root!r} is not a directory")
         if src.weight <= 0:
             raise ConfigError(f"data.sources[{i}].weight={src.weight} must be > 0")
-    missing = [v for v in data.views if v not in data.modality.cameras]
-    if missing:
+    if len(data.modality.cameras) != len(data.views):
         raise ConfigError(
-            f"data.views {missing} have no camera in data.modality.cameras ({dict(data.modality.cameras)}); "
-            f"set data.modality.cameras.{missing[0]}=<camera feature key>"
+            f"data.modality.cameras={list(data.modality.cameras)} must list one camera feature key per view in "
+            f"data.views={list(data.views)}, in the same order"
         )
     unmapped = [k for k in data.mask_keys if k not in data.modality.masks]
     if unmapped:

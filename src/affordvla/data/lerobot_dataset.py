@@ -31,6 +31,13 @@ DEFAULT_MASK_ROOT = "affordance_masks"
 MAX_REPORTED = 20
 
 
+def camera_map(modality: ModalityConfig, views: Sequence[str]) -> dict[str, str]:
+    """View name -> camera feature key (``data.modality.cameras`` is in ``data.views`` order)."""
+    if len(modality.cameras) != len(views):
+        raise DatasetFormatError(f"data.modality.cameras={list(modality.cameras)} must have one key per view in {list(views)}")
+    return dict(zip(views, modality.cameras))
+
+
 def mask_root_of(source: DatasetSourceConfig) -> Path:
     root = Path(source.root)
     if source.mask_root is None:
@@ -97,13 +104,11 @@ def validate_source(
         rep.fatal = True
 
     columns = set(reader.columns())
-    for view in views:
-        if view not in modality.cameras:
-            fatal(f"data.views has {view!r} but data.modality.cameras maps only {sorted(modality.cameras)}",
-                  "add data.modality.cameras." + view + "=<camera key>", None)
-        elif modality.cameras[view] not in reader.camera_keys:
-            fatal(f"camera {modality.cameras[view]!r} (view {view!r}) is not in the dataset; it has {reader.camera_keys}",
-                  f"set data.modality.cameras.{view} to one of them")
+    cameras = camera_map(modality, views)
+    for view, cam in cameras.items():
+        if cam not in reader.camera_keys:
+            fatal(f"camera {cam!r} (view {view!r}) is not in the dataset; it has {reader.camera_keys}",
+                  "set data.modality.cameras to the dataset's camera keys, one per view")
     for key, want, cfg_key in ((modality.state, state_dim, "action_head.state_dim"), (modality.action, action_dim, "action_head.action_dim")):
         if key not in reader.features or key not in columns:
             fatal(f"column {key!r} is missing (columns: {sorted(columns)})", "set data.modality.state / data.modality.action")
@@ -137,7 +142,7 @@ def validate_source(
     if not check_files:
         return rep
     mroot = mask_root_of(source)
-    sizes = {v: tuple(reader.features[modality.cameras[v]].get("shape", [0, 0])[:2]) for v in views}
+    sizes = {v: tuple(reader.features[cam].get("shape", [0, 0])[:2]) for v, cam in cameras.items()}
     seen: set[str] = set()
     for key, cols in _mask_columns(reader, modality, views, mask_keys).items():
         for view, col in zip(views, cols):
@@ -154,12 +159,37 @@ def validate_source(
                     rep.problems.append(Problem(problem, file=str(path), episode=int(ep_of_row[row]), frame=int(frame_of_row[row]),
                                                 fix="re-run python -m affordvla.annotate (it redoes missing or bad masks)"))
                     rep.bad_rows.add(row)
-    video_problems = getattr(reader, "check_videos", None)
-    if callable(video_problems):
-        for msg in video_problems():
-            rep.problems.append(Problem(str(msg), fix="re-encode the video or re-record the episode"))
-            rep.fatal = True
+    for cam in cameras.values():
+        if cam in reader.video_keys:
+            check_video_frames(reader, cam, rep)
     return rep
+
+
+def check_video_frames(reader: LeRobotReader, key: str, rep: ValidationReport) -> None:
+    """Every frame of every episode must have a video frame at its timestamp (packets are indexed,
+    not decoded). An episode whose frame count disagrees with its video is one problem; its
+    unmatched rows go to ``bad_rows``."""
+    from affordvla.data.lerobot import VideoDecoder
+
+    decoders: dict[Path, VideoDecoder] = {}
+    for ep in reader.episodes:
+        rows = range(ep.start, ep.start + ep.length)
+        path = reader.video_path(key, ep.start)
+        dec = decoders.setdefault(path, VideoDecoder(path, tolerance_s=reader.tolerance_s))
+        missing = []
+        for row in rows:
+            try:
+                dec.frame_index(reader.frame_time(key, row))
+            except DatasetFormatError:
+                missing.append(row)
+        if missing:
+            rep.problems.append(Problem(
+                f"{key}: {len(missing)} of {ep.length} frames have no video frame at their timestamp "
+                f"(first: frame {missing[0] - ep.start}); the video and the frame table disagree",
+                file=str(path), episode=ep.index, fix="re-encode the episode's video or re-record the episode"))
+            rep.bad_rows.update(missing)
+    for dec in decoders.values():
+        dec.close()
 
 
 def _check_mask_file(path: Path, frame_hw: tuple[int, int]) -> str | None:
@@ -211,7 +241,7 @@ class LeRobotChunkDataset(Dataset):
         self.mask_root = mask_root_of(source)
         self.modality = modality
         self.views = list(views)
-        self.cameras = [modality.cameras[v] for v in self.views]
+        self.cameras = list(camera_map(modality, self.views).values())
         self.chunk_size = int(chunk_size)
         self.mask_keys = list(mask_keys)
         self.image_size = image_size
@@ -272,7 +302,7 @@ class LeRobotChunkDataset(Dataset):
             "images": torch.stack(images),
             "instruction": self.reader.tasks[int(self.tasks[row])],
             "state": torch.from_numpy(self.state[row].copy()),
-            "actions": torch.from_numpy(np.ascontiguousarray(chunk)),
+            "actions": torch.tensor(chunk),  # a copy: reader columns are read-only views
             "action_mask": torch.arange(self.chunk_size) < (last - row),
             "index": torch.tensor(row, dtype=torch.int64),
         }

@@ -93,12 +93,17 @@ class Segmenter(ABC):
     @classmethod
     def from_options(cls, **options: Any) -> "Segmenter":
         """Build from keyword options (``None`` values mean "use the default")."""
+        return cls(**cls._check_options(options))
+
+    @classmethod
+    def _check_options(cls, options: dict[str, Any]) -> dict[str, Any]:
+        """``options`` without ``None`` values; raises ``ValueError`` naming any the class does not take."""
         options = {k: v for k, v in options.items() if v is not None}
         unknown = sorted(set(options) - set(cls.options))
         if unknown:
             takes = ", ".join(cls.options) if cls.options else "no options"
             raise ValueError(f"segmenter {cls.name!r} does not take {', '.join(unknown)}; it takes: {takes}")
-        return cls(**options)
+        return options
 
 
 # ---------------------------------------------------------------------------------- mask files
@@ -162,14 +167,14 @@ def read_mask_png(path: str | Path, hw: tuple[int, int] | None = None) -> np.nda
     return arr != 0
 
 
-def is_valid_mask_png(path: str | Path, hw: tuple[int, int]) -> bool:
-    """True when ``path`` is a readable single-channel PNG of size ``hw`` (``(H, W)``)."""
+def probe_mask_png(path: str | Path, hw: tuple[int, int]) -> bool | None:
+    """``None`` unless ``path`` is a readable single-channel PNG of size ``hw`` (``(H, W)``);
+    otherwise whether the mask is empty (no nonzero pixel)."""
     try:
         with Image.open(path) as img:
             if img.format != "PNG" or img.mode not in ("L", "1") or img.size != (hw[1], hw[0]):
-                return False
-            img.load()
-        return True
+                return None
+            arr = np.asarray(img)  # decodes the whole file: a truncated one fails here
     except Exception:
-        return False
-
+        return None
+    return not bool(arr.any())

@@ -128,4 +128,14 @@ class AffordVLAModule(L.LightningModule):
                 raise ValueError(
                     f"checkpoint {key} has {len(theirs[key]['min'])} dims but the data has {len(mine[key]['min'])}"
                 )
+        mine_cfg = (self.checkpoint_meta.get("config") or {}).get("data", {})
+        theirs_cfg = (meta.get("config") or {}).get("data", {})
+        for key in ("views",):
+            if key in mine_cfg and key in theirs_cfg and list(mine_cfg[key]) != list(theirs_cfg[key]):
+                raise ValueError(f"checkpoint was trained on data.{key}={theirs_cfg[key]} but the data has {mine_cfg[key]}")
+        for key in ("state", "action"):
+            a = (mine_cfg.get("modality") or {}).get(key)
+            b = (theirs_cfg.get("modality") or {}).get(key)
+            if a and b and a != b:
+                raise ValueError(f"checkpoint {key} key is {b!r} but the data's is {a!r} (data.modality.{key})")
         self._applied_stage = None  # re-applied from global_step at the next batch

@@ -1,0 +1,22 @@
+"""The one error type of the LeRobot format layer."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class DatasetFormatError(ValueError):
+    """A dataset on disk (or a value handed to the writer) does not follow the LeRobot format.
+
+    Messages name the file, the episode/frame where relevant, and what would fix it.
+    """
+
+    def __init__(self, message: str, *, path: str | Path | None = None, fix: str | None = None) -> None:
+        parts = [message]
+        if path is not None and str(path) not in message:
+            parts.append(f"(file: {path})")
+        if fix:
+            parts.append(f"Fix: {fix}")
+        super().__init__(" ".join(parts))
+        self.path = Path(path) if path is not None else None
+        self.fix = fix
