@@ -120,7 +120,7 @@ def test_fit_logs_both_losses_and_checkpoint_carries_config_and_stats(compose, t
     result = run(cfg, tmp_path)
     metrics_csv = (tmp_path / "logs" / "metrics.csv").read_text()
     assert "train/loss_act" in metrics_csv and "train/loss_aff" in metrics_csv
-    for key in ("val/mask_iou", "val/mask_hit", "val/action_mse"):
+    for key in ("val/mask_iou", "val/mask_iou/primary", "val/mask_iou/wrist", "val/mask_hit", "val/action_mse"):
         assert 0.0 <= result["metrics"][key] <= (1.0 if "mask" in key else 100.0), key
     ckpt = read_checkpoint(result["checkpoint"])
     meta = ckpt["affordvla"]

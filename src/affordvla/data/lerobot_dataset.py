@@ -39,10 +39,17 @@ def camera_map(modality: ModalityConfig, views: Sequence[str]) -> dict[str, str]
 
 
 def mask_root_of(source: DatasetSourceConfig) -> Path:
+    """``data.sources[i].mask_root``; else the one ``affordvla.annotate`` recorded in
+    meta/affordance.json; else ``<root>/affordance_masks``. Relative paths are under the root."""
+    import json
+
     root = Path(source.root)
-    if source.mask_root is None:
-        return root / DEFAULT_MASK_ROOT
-    m = Path(source.mask_root)
+    m = source.mask_root
+    if m is None:
+        meta = root / "meta" / "affordance.json"
+        if meta.is_file():
+            m = json.loads(meta.read_text()).get("mask_root")
+    m = Path(m or DEFAULT_MASK_ROOT)
     return m if m.is_absolute() else root / m
 
 

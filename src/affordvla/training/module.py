@@ -21,6 +21,11 @@ from affordvla.training.schedule import FREEZABLE, Stage, TrainingSchedule
 CHECKPOINT_KEY = "affordvla"
 
 
+def _key(view: str) -> str:
+    """A module-name-safe key for a view name (ModuleDict keys cannot contain '.')."""
+    return view.replace(".", "_")
+
+
 def joint_loss(out: PolicyOutput, stage: Stage) -> torch.Tensor:
     """L_joint = w_act * L_act + w_aff * L_aff with the stage's weights."""
     loss = stage.act_loss_weight * out.loss_act
@@ -45,6 +50,7 @@ class AffordVLAModule(L.LightningModule):
         self._applied_stage: int | None = None
         self._parts = policy.parameter_groups()
         self.val_iou = BinaryJaccardIndex(threshold=0.5)
+        self.val_iou_per_view = torch.nn.ModuleDict({_key(v): BinaryJaccardIndex(threshold=0.5) for v in policy.view_names})
 
     # ----------------------------------------------------------------- stages
     @property
@@ -92,8 +98,15 @@ class AffordVLAModule(L.LightningModule):
         if out.loss_aff is not None:
             self.log("val/loss_aff", out.loss_aff, batch_size=bs, sync_dist=True)
         if out.logits is not None and out.target_masks is not None:
-            self.val_iou.update(torch.sigmoid(out.logits).flatten(), (out.target_masks >= 0.5).long().flatten())
+            prob, target = torch.sigmoid(out.logits), (out.target_masks >= 0.5).long()
+            valid = batch["mask_valid"].bool() if "mask_valid" in batch else torch.ones(prob.shape[:2], dtype=torch.bool, device=prob.device)
+            self.val_iou.update(prob[valid].flatten(), target[valid].flatten())
             self.log("val/mask_iou", self.val_iou, batch_size=bs)
+            for v, name in enumerate(self.policy.view_names):
+                if valid[:, v].any():
+                    metric = self.val_iou_per_view[_key(name)]
+                    metric.update(prob[:, v][valid[:, v]].flatten(), target[:, v][valid[:, v]].flatten())
+                    self.log(f"val/mask_iou/{name}", metric, batch_size=bs)
             # pointing accuracy: the highest-logit patch of a view lies on the target (threshold-free)
             top = out.logits.flatten(2).argmax(-1, keepdim=True)
             hit = (out.target_masks.flatten(2).gather(2, top).squeeze(-1) > 0).float()
