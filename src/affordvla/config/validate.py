@@ -85,6 +85,8 @@ def validate(cfg: DictConfig) -> TrainingSchedule:
         from affordvla.segmenters import SEGMENTERS
 
         _choice("affordance.segmenter", cfg.affordance.segmenter, SEGMENTERS.names())
+        # at inference the segmenter sees only the observation: no recorded masks, no options
+        _choice("affordance.segmenter (one that runs on an observation alone)", cfg.affordance.segmenter, ("color_prompt",))
         if cfg.affordance.source != "external":
             raise ConfigError(f"affordance.segmenter applies to affordance=external only, not affordance={cfg.affordance.source}")
     source = build_affordance_source(cfg.affordance.source, cfg.affordance.mask_key, cfg.affordance.segmenter)
