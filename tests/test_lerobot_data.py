@@ -147,8 +147,10 @@ def test_missing_and_wrong_size_masks_name_file_episode_frame(compose, tmp_path)
     root = write_dataset(tmp_path / "bad")
     (root / "affordance_masks" / "primary" / "episode_000001" / "frame_000002.png").unlink()
     Image.fromarray(np.zeros((10, 12), np.uint8)).save(root / "affordance_masks" / "wrist" / "episode_000002" / "frame_000000.png")
+    (root / "affordance_masks" / "primary" / "episode_000000" / "frame_000001.png").write_bytes(b"not a png")
     msg = _expect(compose, root, "mask file is missing")
     assert "episode_000001/frame_000002.png" in msg and "episode 1, frame 2" in msg
+    assert "mask file is unreadable" in msg and "episode 0, frame 1" in msg
     assert "mask is 10x12 but the frame is 32x32" in msg and "episode 2, frame 0" in msg
 
 
@@ -176,6 +178,10 @@ def test_nan_state_is_reported_and_can_be_skipped(compose, tmp_path, caplog):
 
 def test_dims_that_disagree_with_the_config_are_reported(compose, dataset):
     _expect(compose, dataset, "'action' has 7 dims but action_head.action_dim=6", "action_head.action_dim=6")
+
+
+def test_missing_state_column_is_reported(compose, dataset):
+    _expect(compose, dataset, "column 'observation.joints' is missing", "data.modality.state=observation.joints")
 
 
 def test_unknown_camera_is_reported(compose, dataset):
