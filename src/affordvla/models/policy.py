@@ -13,7 +13,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -175,9 +174,9 @@ class AffordVLAPolicy(nn.Module):
         self.eval()
         try:
             obs = dict(observation)
-            single = torch.as_tensor(obs["images"]).ndim == 4
+            images = torch.as_tensor(obs["images"])
+            single = images.ndim == 4
             device = next(self.parameters()).device
-            images = torch.as_tensor(np.asarray(obs["images"]) if not torch.is_tensor(obs["images"]) else obs["images"])
             state = torch.as_tensor(obs["state"], dtype=torch.float32)
             instr = obs["instruction"]
             if single:
