@@ -256,3 +256,38 @@ def test_video_shorter_than_its_frame_table_is_reported(compose, tmp_path):
     encode_video(frames[:-3], path, fps=10, codec="h264")  # the last episode loses 3 frames
     msg = _expect(compose, root, "3 of 4 frames have no video frame")
     assert "episode 2" in msg and str(path) in msg
+
+
+def test_skipped_bad_action_frames_end_the_chunks_before_them(compose, tmp_path):
+    """With skip_bad_frames, no sample's chunk may reach a NaN action of a skipped frame."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root = write_dataset(tmp_path / "nan_action")
+    f = sorted((root / "data").rglob("*.parquet"))[0]
+    table = pq.read_table(f)
+    actions = np.stack(table.column("action").to_numpy(zero_copy_only=False)).astype(np.float32)
+    actions[7, 0] = np.nan  # episode 1, frame 2
+    col = pa.array(list(actions), type=table.schema.field("action").type)
+    pq.write_table(table.set_column(table.schema.get_field_index("action"), "action", col), f)
+    cfg = compose(*lerobot_overrides(root), "data.skip_bad_frames=true", "data.val_fraction=0")
+    dm = build_datamodule(cfg.data, cfg.action_head)
+    ds = dm._datasets()[0][0]
+    for i in range(len(ds)):
+        item = ds[i]
+        assert torch.isfinite(item["actions"][item["action_mask"]]).all(), int(item["index"])
+    item = ds[int(np.flatnonzero(ds.rows == 6)[0])]  # the frame just before the bad one
+    assert item["action_mask"].tolist() == [True] + [False] * 7
+
+
+def test_masks_and_images_stay_aligned_when_resized(compose, dataset):
+    """nearest-exact mask resizing keeps the mask's centroid on the object in the resized image."""
+    cfg = compose(*lerobot_overrides(dataset), "data.val_fraction=0", "data.image_size=72")
+    ds = build_datamodule(cfg.data, cfg.action_head)._datasets()[0][0]
+    item = ds[0]
+    m = item["masks"][0]
+    ys, xs = torch.nonzero(m, as_tuple=True)
+    assert len(ys) > 0
+    pix = item["images"][0].float()[:, ys, xs].mean(1)  # colour under the mask: the object's, not the table's
+    ring = item["images"][0].float().mean((1, 2))
+    assert (pix - ring).abs().max() > 20

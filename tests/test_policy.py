@@ -128,3 +128,19 @@ def test_external_source_with_a_frozen_segmenter_matches_data_masks(compose):
     assert torch.equal(made, full["external_masks"])
     obs = {k: batch[k] for k in ("images", "instruction", "state")}
     assert policy.predict_action(obs)["selection"].shape[:2] == (batch["state"].shape[0], 2)
+
+
+def test_bf16_backbone_meets_fp32_heads(compose):
+    """A bf16 backbone (e.g. for inference) feeds the fp32 heads without dtype errors."""
+    policy, batch, _ = _policy_and_batch(compose, "affordance=internal", "schedule=one_stage_pred")
+    policy.backbone.model.to(torch.bfloat16)
+    out = policy.predict_action(batch)
+    assert out["actions"].dtype == torch.float32 and torch.isfinite(out["actions"]).all()
+
+
+def test_training_bf16_vlm_weights_is_rejected(compose):
+    from affordvla.config.validate import ConfigError
+
+    with pytest.raises(ConfigError, match="no fp32 master copy"):
+        validate(compose("backbone.dtype=bfloat16"))
+    validate(compose("backbone.dtype=bfloat16", "backbone.lora.enabled=true"))  # LoRA adapters: allowed

@@ -165,11 +165,18 @@ def build_trainer(cfg: DictConfig, run_dir: Path, extra_callbacks: tuple = (), c
     import lightning as L
 
     t = cfg.trainer
+    strategy: Any = t.strategy
+    if isinstance(strategy, str) and strategy.startswith("ddp") and any(st.freeze for st in cfg.schedule.stages):
+        # stages freeze parts after DDP wraps the model: frozen parameters get no gradient
+        from lightning.pytorch.strategies import DDPStrategy
+
+        start = "spawn" if "spawn" in strategy else "popen"
+        strategy = DDPStrategy(find_unused_parameters=True, start_method=start)
     kwargs: dict[str, Any] = dict(
         accelerator=t.accelerator,
         devices=t.devices,
         num_nodes=t.num_nodes,
-        strategy=t.strategy,
+        strategy=strategy,
         precision=t.precision,
         max_steps=t.max_steps,
         fast_dev_run=t.fast_dev_run if t.fast_dev_run else False,

@@ -206,8 +206,8 @@ def convert(cfg: ConvertConfig) -> Path:
                 writer.add_frame(frame)
             writer.save_episode()
         writer.finalize()
-        if out.exists():
-            shutil.rmtree(out)
+        if out.exists():  # move the old dataset aside first, so a failed rename loses nothing
+            (out).rename(tmp / "previous")
         (tmp / "dataset").rename(out)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -69,6 +69,14 @@ def validate(cfg: DictConfig) -> TrainingSchedule:
     if bad_ds:
         raise ConfigError(f"backbone.deepstack_visual_indexes={list(bb.deepstack_visual_indexes)} must lie in [0, vision_depth={bb.vision_depth})")
     spec = vision_spec(cfg)
+    if bb.dtype != "float32" and not bb.lora.enabled and not cfg.trainer.fast_dev_run:
+        trains_vlm = any("vlm" not in st.freeze for st in cfg.schedule.stages)
+        if trains_vlm:
+            raise ConfigError(
+                f"backbone.dtype={bb.dtype} would train the VLM's {bb.dtype} weights with no fp32 master copy (updates "
+                "below bf16 resolution are lost); keep backbone.dtype=float32 with trainer.precision=bf16-mixed, or "
+                "enable backbone.lora, or freeze vlm in every stage"
+            )
 
     ah = cfg.action_head
     if ah.hidden_dim % ah.num_heads:

@@ -123,7 +123,7 @@ class LeRobotDataModule(L.LightningDataModule):
         for reader, src in zip(self.readers, self.cfg.sources):
             rep = validate_source(reader, src, self.cfg.modality, self.cfg.views, self.cfg.mask_keys,
                                   action_dim=self.action_cfg.action_dim, state_dim=self.action_cfg.state_dim,
-                                  check_files=self.cfg.check_files)
+                                  check_files=self.cfg.check_files, image_size=self.cfg.image_size)
             rep.raise_if_failed(self.cfg.skip_bad_frames)
             if rep.bad_rows:
                 log.warning("%s: skipping %d bad frames (data.skip_bad_frames=true): %s", reader.root, len(rep.bad_rows),
@@ -170,6 +170,12 @@ class LeRobotDataModule(L.LightningDataModule):
         if len(train) == 1:
             dataset, sampler, shuffle = train[0], None, True
         else:
+            empty = [str(src.root) for ds, src in zip(train, self.cfg.sources) if len(ds) == 0]
+            if empty:
+                from affordvla.data.lerobot import DatasetFormatError
+
+                raise DatasetFormatError(f"mixture sources {empty} have no training frames (episode split / skipping); "
+                                         "lower data.val_fraction or drop them from data.sources")
             dataset = ConcatDataset(train)
             total = sum(s.weight for s in self.cfg.sources)
             weights = torch.cat([torch.full((len(ds),), src.weight / total / max(len(ds), 1)) for ds, src in zip(train, self.cfg.sources)])

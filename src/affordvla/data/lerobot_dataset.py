@@ -48,8 +48,11 @@ def mask_root_of(source: DatasetSourceConfig) -> Path:
     if m is None:
         meta = root / "meta" / "affordance.json"
         if meta.is_file():
-            m = json.loads(meta.read_text()).get("mask_root")
-    m = Path(m or DEFAULT_MASK_ROOT)
+            try:
+                m = json.loads(meta.read_text()).get("mask_root")
+            except (json.JSONDecodeError, AttributeError) as exc:
+                raise DatasetFormatError(f"{meta} is not valid JSON ({exc}); re-run python -m affordvla.annotate") from None
+    m = Path(m or DEFAULT_MASK_ROOT).expanduser()
     return m if m.is_absolute() else root / m
 
 
@@ -101,6 +104,7 @@ def validate_source(
     action_dim: int,
     state_dim: int,
     check_files: bool = True,
+    image_size: int | None = 0,
 ) -> ValidationReport:
     """Check one dataset against the config; frame-level problems mark rows in ``bad_rows``."""
     rep = ValidationReport(str(reader.root))
@@ -116,6 +120,10 @@ def validate_source(
         if cam not in reader.camera_keys:
             fatal(f"camera {cam!r} (view {view!r}) is not in the dataset; it has {reader.camera_keys}",
                   "set data.modality.cameras to the dataset's camera keys, one per view")
+    if image_size is None and not rep.fatal:
+        sizes = {v: reader.frame_hw(c) for v, c in cameras.items()}
+        if len(set(sizes.values())) > 1:
+            fatal(f"views have different frame sizes {sizes} and data.image_size is null", "set data.image_size=<pixels>")
     for key, want, cfg_key in ((modality.state, state_dim, "action_head.state_dim"), (modality.action, action_dim, "action_head.action_dim")):
         if key not in reader.features or key not in columns:
             fatal(f"column {key!r} is missing (columns: {sorted(columns)})", "set data.modality.state / data.modality.action")
@@ -137,7 +145,12 @@ def validate_source(
     if rep.fatal:
         return rep
 
-    ep_of_row = np.repeat([e.index for e in reader.episodes], [e.length for e in reader.episodes])
+    ep_of_row = np.array([reader.episode_of(r).index for r in range(reader.num_frames)], dtype=np.int64)
+    unknown_tasks = sorted(set(np.unique(reader.task_index_column()).tolist()) - set(reader.tasks))
+    if unknown_tasks:
+        fatal(f"task_index values {unknown_tasks[:10]} are not in the task table", "restore meta/tasks.parquet (or tasks.jsonl)",
+              str(reader.root / "meta"))
+        return rep
     frame_of_row = reader.column("frame_index") if "frame_index" in columns else np.concatenate([np.arange(e.length) for e in reader.episodes])
     for key in (modality.state, modality.action):
         values = np.asarray(reader.column(key), dtype=np.float64).reshape(reader.num_frames, -1)
@@ -149,7 +162,7 @@ def validate_source(
     if not check_files:
         return rep
     mroot = mask_root_of(source)
-    sizes = {v: tuple(reader.features[cam].get("shape", [0, 0])[:2]) for v, cam in cameras.items()}
+    sizes = {v: reader.frame_hw(cam) for v, cam in cameras.items()}
     seen: set[str] = set()
     for key, cols in _mask_columns(reader, modality, views, mask_keys).items():
         for view, col in zip(views, cols):
@@ -217,7 +230,8 @@ def _resize(x: torch.Tensor, size: int | None, mode: str) -> torch.Tensor:
     if size is None or tuple(x.shape[-2:]) == (size, size):
         return x
     if mode == "nearest":
-        return F.interpolate(x[None].float(), size=(size, size), mode="nearest")[0].to(x.dtype)
+        # pixel-centre sampling, the same geometry as the bilinear image resize (align_corners=False)
+        return F.interpolate(x[None].float(), size=(size, size), mode="nearest-exact")[0].to(x.dtype)
     y = F.interpolate(x[None].float(), size=(size, size), mode="bilinear", align_corners=False, antialias=True)[0]
     return y.round().clamp(0, 255).to(torch.uint8)
 
@@ -264,12 +278,17 @@ class LeRobotChunkDataset(Dataset):
             ends.append(np.full(ep.length, ep.start + ep.length))
         rows_arr = np.concatenate(rows) if rows else np.zeros(0, dtype=np.int64)
         ends_arr = np.concatenate(ends) if ends else np.zeros(0, dtype=np.int64)
+        if exclude_rows:
+            # a chunk also ends before the next bad frame, so no chunk reaches a NaN action
+            bad = np.array(sorted(exclude_rows), dtype=np.int64)
+            nxt = np.searchsorted(bad, rows_arr, side="right")
+            has_next = nxt < len(bad)
+            ends_arr = np.where(has_next, np.minimum(ends_arr, bad[np.minimum(nxt, len(bad) - 1)]), ends_arr)
         keep = np.array([r not in exclude_rows for r in rows_arr], dtype=bool) if exclude_rows else np.ones(len(rows_arr), bool)
         self.skipped = int((~keep).sum())
         self.rows, self.episode_end = rows_arr[keep], ends_arr[keep]
         self.state = np.asarray(reader.column(modality.state), dtype=np.float32).reshape(reader.num_frames, -1)
         self.action = np.asarray(reader.column(modality.action), dtype=np.float32).reshape(reader.num_frames, -1)
-        self.tasks = reader.task_index_column()
         self.mask_paths = {
             key: [reader.column(f"{modality.masks[key]}.{v}") for v in self.views] for key in self.mask_keys
         }
@@ -307,7 +326,7 @@ class LeRobotChunkDataset(Dataset):
             chunk = np.concatenate([chunk, np.repeat(chunk[-1:], pad, axis=0)])
         item = {
             "images": torch.stack(images),
-            "instruction": self.reader.tasks[int(self.tasks[row])],
+            "instruction": self.reader.task_of(row),
             "state": torch.from_numpy(self.state[row].copy()),
             "actions": torch.tensor(chunk),  # a copy: reader columns are read-only views
             "action_mask": torch.arange(self.chunk_size) < (last - row),
@@ -318,8 +337,7 @@ class LeRobotChunkDataset(Dataset):
             for key in self.mask_keys:
                 masks = []
                 for v, cam in enumerate(self.cameras):
-                    shape = self.reader.features[cam].get("shape", [0, 0])
-                    m, ok = self._mask(key, v, row, (int(shape[0]), int(shape[1])))
+                    m, ok = self._mask(key, v, row, self.reader.frame_hw(cam))
                     valid[v] &= ok
                     masks.append(_resize(torch.from_numpy(m)[None], self.image_size, "nearest")[0])
                 item[key] = torch.stack(masks)
@@ -333,7 +351,7 @@ def split_episodes(episodes: Sequence[int], val_fraction: float, seed: int) -> t
     eps = sorted(episodes)
     if not 0.0 <= val_fraction < 1.0:
         raise ValueError(f"data.val_fraction={val_fraction} must lie in [0, 1)")
-    n_val = 0 if val_fraction == 0 or len(eps) < 2 else max(1, round(val_fraction * len(eps)))
+    n_val = 0 if val_fraction == 0 or len(eps) < 2 else min(len(eps) - 1, max(1, round(val_fraction * len(eps))))
     order = np.random.default_rng(seed).permutation(len(eps))
     val = sorted(eps[i] for i in order[:n_val])
     train = [e for e in eps if e not in set(val)]
@@ -362,7 +380,10 @@ def source_stats(reader: LeRobotReader, key: str, rows: np.ndarray, mode: str) -
         raise ValueError(f"data.normalization.stats={mode!r}; valid: meta, compute")
     meta = (reader.stats or {}).get(key) if mode == "meta" else None
     if meta and all(s in meta for s in ("min", "max", "mean", "std")):
-        return {s: [float(x) for x in np.ravel(meta[s])] for s in ("min", "max", "mean", "std")}, "meta/stats.json"
+        picked = {s: [float(x) for x in np.ravel(meta[s])] for s in ("min", "max", "mean", "std")}
+        if all(np.isfinite(v).all() for v in picked.values()):
+            return picked, "meta/stats.json"
+        log.warning("%s: meta/stats.json has non-finite stats for %r; computing them from the frames", reader.root, key)
     values = np.asarray(reader.column(key), dtype=np.float64).reshape(reader.num_frames, -1)[rows]
     if not len(values) or not math.isfinite(float(values.sum())):
         raise DatasetFormatError(f"{reader.root}: cannot compute stats of {key!r} over {len(values)} frames (empty or non-finite)")

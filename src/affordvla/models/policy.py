@@ -110,6 +110,11 @@ class AffordVLAPolicy(nn.Module):
 
     # ----------------------------------------------------------------- forward pieces
     def _affordance(self, enc: BackboneOutput, batch: Mapping[str, Any], pool_with: str):
+        # the heads keep fp32 weights even when the backbone runs in bf16: meet them in their dtype
+        dtype = next(self.action_head.parameters()).dtype
+        enc.hidden, enc.patch_features = enc.hidden.to(dtype), enc.patch_features.to(dtype)
+        if enc.aff_states is not None:
+            enc.aff_states = enc.aff_states.to(dtype)
         b, v = enc.patch_features.shape[:2]
         logits = None
         if self.affordance_head is not None:

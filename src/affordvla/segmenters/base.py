@@ -146,7 +146,8 @@ def write_mask_png(path: str | Path, mask: np.ndarray) -> None:
 
 
 def read_mask_png(path: str | Path, hw: tuple[int, int] | None = None) -> np.ndarray:
-    """Bool ``[H, W]``: nonzero pixels of the PNG at ``path`` (any mode; colour -> any channel).
+    """Bool ``[H, W]``: foreground pixels (> 127, SPEC's rule, the same as the training loader) of
+    the PNG at ``path`` (any mode; colour -> any channel).
 
     Raises ``FileNotFoundError`` when missing, ``ValueError`` when unreadable or (with ``hw``)
     of another size.
@@ -160,16 +161,18 @@ def read_mask_png(path: str | Path, hw: tuple[int, int] | None = None) -> np.nda
         raise
     except Exception as exc:  # PIL raises several types for corrupt files
         raise ValueError(f"mask file {path} is unreadable ({type(exc).__name__}: {exc})") from exc
+    if arr.dtype == bool:  # mode "1"
+        arr = arr.astype(np.uint8) * 255
     if arr.ndim == 3:
-        arr = arr.any(axis=-1) if arr.shape[-1] != 4 else arr[..., :3].any(axis=-1)
+        arr = arr[..., :3].max(axis=-1)
     if hw is not None and tuple(arr.shape[:2]) != tuple(hw):
         raise ValueError(f"mask file {path} is {arr.shape[0]}x{arr.shape[1]} but the frame is {hw[0]}x{hw[1]}")
-    return arr != 0
+    return arr > 127
 
 
 def probe_mask_png(path: str | Path, hw: tuple[int, int]) -> bool | None:
     """``None`` unless ``path`` is a readable single-channel PNG of size ``hw`` (``(H, W)``);
-    otherwise whether the mask is empty (no nonzero pixel)."""
+    otherwise whether the mask is empty (no pixel > 127, the loader's rule)."""
     try:
         with Image.open(path) as img:
             if img.format != "PNG" or img.mode not in ("L", "1") or img.size != (hw[1], hw[0]):
@@ -177,4 +180,4 @@ def probe_mask_png(path: str | Path, hw: tuple[int, int]) -> bool | None:
             arr = np.asarray(img)  # decodes the whole file: a truncated one fails here
     except Exception:
         return None
-    return not bool(arr.any())
+    return not bool((arr.astype(np.uint8) * 255 if arr.dtype == bool else arr).max() > 127)

@@ -1,7 +1,7 @@
 """``sim_gt``: ground-truth target masks recorded with the episodes by the simulator.
 
 Recording convention: the recorder writes the instance segmentation of the target object of
-every frame as a PNG (nonzero = target) at::
+every frame as a PNG (> 127 = target, e.g. 0/255) at::
 
     <dataset root>/sim_masks/<view or camera_key>/episode_{e:06d}/frame_{f:06d}.png
 

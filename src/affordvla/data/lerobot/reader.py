@@ -528,6 +528,10 @@ class LeRobotReader:
             out = np.empty((0, h, w, 3), dtype=np.uint8)
         return out
 
+    def frame_hw(self, key: str) -> tuple[int, int]:
+        """(height, width) of camera ``key``'s frames, from its feature shape (HWC or CHW)."""
+        return self._hw(key, list(self.features[key].get("shape", [0, 0, 3])))
+
     def _hw(self, key: str, shape: list[int]) -> tuple[int, int]:
         names = self.features[key].get("names") or []
         if list(names)[:1] == ["channels"] or (len(shape) == 3 and shape[0] == 3 and shape[2] != 3):
