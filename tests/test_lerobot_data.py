@@ -291,3 +291,21 @@ def test_masks_and_images_stay_aligned_when_resized(compose, dataset):
     pix = item["images"][0].float()[:, ys, xs].mean(1)  # colour under the mask: the object's, not the table's
     ring = item["images"][0].float().mean((1, 2))
     assert (pix - ring).abs().max() > 20
+
+
+def test_empty_episodes_are_refused_when_written_and_reported_when_read(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    writer = LeRobotWriter(tmp_path / "w", fps=10, features={"action": {"dtype": "float32", "shape": [2], "names": None}})
+    with pytest.raises(DatasetFormatError, match="without frames"):
+        writer.save_episode()
+    root = write_dataset(tmp_path / "empty", masks=False)
+    f = sorted((root / "meta" / "episodes").rglob("*.parquet"))[0]
+    t = pq.read_table(f)
+    lengths = t.column("length").to_pylist()
+    lengths[1] = 0
+    t = t.set_column(t.schema.get_field_index("length"), "length", pa.array(lengths, type=t.schema.field("length").type))
+    pq.write_table(t, f)
+    with pytest.raises(DatasetFormatError, match="episode 1: .* says length 0"):
+        LeRobotReader(root)
