@@ -46,26 +46,25 @@ TASKS = ("pick up the red block", "push the green cube", "pick up the red block"
 CAMS = ("observation.images.front", "observation.images.wrist")
 
 
+def _load_interop_tool():
+    """tools/lerobot_interop.py's deterministic frame/vector generators (the fixtures' too)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("lerobot_interop", REPO / "tools" / "lerobot_interop.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+_TOOL = _load_interop_tool()
+
+
 def frame_image(cam: int, ep: int, f: int) -> np.ndarray:
-    """A smooth background with two moving coloured squares (deterministic)."""
-    yy, xx = np.mgrid[0:H, 0:W]
-    img = np.empty((H, W, 3), dtype=np.uint8)
-    img[..., 0] = (40 + 60 * xx / (W - 1) + 20 * cam).astype(np.uint8)
-    img[..., 1] = (30 + 50 * yy / (H - 1) + 15 * ep).astype(np.uint8)
-    img[..., 2] = 90 + 30 * cam
-    s = 12
-    x0, y0 = (4 + 3 * f + 7 * ep + 11 * cam) % (W - s), (6 + 2 * f + 5 * cam) % (H - s)
-    img[y0 : y0 + s, x0 : x0 + s] = (230, 40 + 60 * ep, 30 + 80 * cam)
-    x1, y1 = (W - s - 2 * f - 5 * ep) % (W - s), (H - s - 1 - f) % (H - s)
-    img[y1 : y1 + s // 2, x1 : x1 + s // 2] = (20, 200, 240 - 50 * cam)
-    return img
+    return _TOOL.synthetic_frame(cam, ep, f, H, W)
 
 
 def vectors(ep: int, f: int) -> tuple[np.ndarray, np.ndarray]:
-    t = f / FPS
-    state = np.array([np.sin(t + k + ep) for k in range(8)], dtype=np.float32)
-    action = np.array([np.cos(0.5 * t + k - ep) for k in range(7)], dtype=np.float32)
-    return state, action
+    return _TOOL.synthetic_vectors(ep, f)
 
 
 FEATURES = {
