@@ -1,0 +1,361 @@
+"""``python -m affordvla.evaluate checkpoint=PATH sim=NAME trials=N workers=W [key=value ...]``
+
+Evaluates a checkpoint file in sim workers (their own venv, see affordvla_sim): a policy server is
+started in this process on 127.0.0.1, W worker processes run the episodes and query it. Writes to
+``out`` (default ``<checkpoint's run>/eval/<sim>-step<N>``):
+
+- ``results.json``: overall and per-task success with 95% Wilson intervals, lost episodes, worker
+  failures, timing (sim steps/s, episodes/min, inference ms), the protocol and the config;
+- ``results.md``: the same as a markdown table (also printed);
+- ``videos/<id>.mp4``: rollouts of the first ``videos`` episodes;
+- ``overlays/<id>.png``: the frames the policy saw, with the predicted affordance mask and the
+  selected top-k patches drawn on them.
+
+Episode i uses seed ``seed + i``: the seed draws the scene, so the same seed and trials give the
+same initial states. Config errors exit with code 2 before any model or worker starts.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, Optional
+
+import numpy as np
+from omegaconf import MISSING, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from affordvla.config.store import config_dir
+from affordvla.utils.io import atomic_write_text
+
+
+@dataclass
+class ProtocolConfig:
+    max_steps: int = 60
+    wait_steps: int = 0
+    execute_steps: Optional[int] = 8
+    rotate_180: bool = False
+    views: Dict[str, str] = field(default_factory=dict)
+
+
+@dataclass
+class EvalConfig:
+    checkpoint: str = MISSING
+    sim: str = "pick_cube"
+    task: str = "pick_cube"
+    spec: Dict[str, Any] = field(default_factory=dict)
+    protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
+    trials: int = 20
+    workers: int = 1
+    seed: int = 1_000_000  # disjoint from the seeds `affordvla.record` uses by default
+    out: Optional[str] = None
+    videos: int = 2
+    overlay_frames: int = 6
+    device: str = "cpu"
+    num_steps: Optional[int] = None
+    episode_timeout_s: float = 300.0
+    max_restarts: int = 2
+    overwrite: bool = False
+
+
+class EvalConfigError(ValueError):
+    pass
+
+
+def sim_presets() -> dict[str, Path]:
+    return {p.stem: p for p in sorted((config_dir() / "sim").glob("*.yaml"))}
+
+
+def compose_eval_config(argv: list[str]):
+    """Schema <- configs/sim/<sim>.yaml <- command line; unknown keys fail naming the valid ones."""
+    for arg in argv:
+        if "=" not in arg:
+            raise EvalConfigError(f"arguments are key=value, got {arg!r}")
+    cli = OmegaConf.from_dotlist(argv)
+    schema = OmegaConf.structured(EvalConfig)
+    sim = cli.get("sim", schema.sim)
+    presets = sim_presets()
+    if sim not in presets:
+        raise EvalConfigError(f"unknown sim={sim!r}; configs/sim has: {', '.join(presets)}")
+    try:
+        cfg = OmegaConf.merge(schema, OmegaConf.load(presets[sim]), cli)
+        OmegaConf.to_container(cfg, throw_on_missing=True)
+    except OmegaConfBaseException as exc:
+        msg = str(exc).splitlines()[0]
+        keys = ", ".join(f.name for f in dataclasses.fields(EvalConfig))
+        raise EvalConfigError(f"{msg} (valid keys: {keys}; protocol.* {', '.join(f.name for f in dataclasses.fields(ProtocolConfig))})") from None
+    return cfg
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95% Wilson score interval for a binomial proportion (well-behaved at 0 and n)."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def validate(cfg, policy_cfg=None) -> None:
+    from affordvla_sim.tasks import make_spec
+
+    if cfg.trials < 1:
+        raise EvalConfigError(f"trials={cfg.trials}: need at least 1 episode")
+    if cfg.workers < 1:
+        raise EvalConfigError(f"workers={cfg.workers}: need at least 1 worker")
+    p = cfg.protocol
+    if p.max_steps < 1 or p.wait_steps < 0 or (p.execute_steps is not None and p.execute_steps < 1):
+        raise EvalConfigError(f"protocol: max_steps>=1, wait_steps>=0, execute_steps>=1 or null; got {OmegaConf.to_container(p)}")
+    try:
+        spec = make_spec(cfg.task, OmegaConf.to_container(cfg.spec))
+    except ValueError as exc:
+        raise EvalConfigError(str(exc)) from None
+    cams = set(spec.cameras)
+    bad = {k: v for k, v in p.views.items() if v not in cams}
+    if bad:
+        raise EvalConfigError(f"protocol.views maps to cameras {bad} the task does not render; it has {sorted(cams)}")
+    if policy_cfg is not None:
+        views = list(policy_cfg.data.views)
+        if sorted(p.views) != sorted(views):
+            raise EvalConfigError(f"protocol.views has {sorted(p.views)}; the checkpoint's policy uses views {views} "
+                                  "(set protocol.views.<view>=<camera> for each)")
+        ah = policy_cfg.action_head
+        if p.execute_steps is not None and p.execute_steps > ah.chunk_size:
+            raise EvalConfigError(f"protocol.execute_steps={p.execute_steps} exceeds the policy's chunk_size={ah.chunk_size}")
+        from affordvla_sim.tasks import TASKS
+
+        task_cls = TASKS[cfg.task][1]
+        if ah.action_dim != task_cls.action_dim or ah.state_dim != task_cls.state_dim:
+            raise EvalConfigError(f"the policy has state_dim={ah.state_dim}, action_dim={ah.action_dim}; task "
+                                  f"{cfg.task!r} has {task_cls.state_dim} and {task_cls.action_dim}")
+
+
+# ---- outputs ---------------------------------------------------------------------------------
+def write_video(path: Path, frames: np.ndarray, fps: int) -> None:
+    import av
+
+    tmp = path.with_name(f".{path.stem}.tmp.mp4")
+    h, w = frames.shape[1] // 2 * 2, frames.shape[2] // 2 * 2
+    with av.open(str(tmp), "w") as container:
+        stream = container.add_stream("libx264", rate=fps)
+        stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
+        stream.options = {"crf": "20"}
+        for f in frames:
+            for pkt in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f[:h, :w]), format="rgb24")):
+                container.mux(pkt)
+        for pkt in stream.encode():
+            container.mux(pkt)
+    tmp.replace(path)
+
+
+def overlay(image: np.ndarray, probs: np.ndarray | None, selected: np.ndarray | None) -> np.ndarray:
+    """The predicted mask as a red tint (alpha = probability) and selected patches as green boxes."""
+    img = image.astype(np.float32)
+    h, w = img.shape[:2]
+    if probs is not None:
+        gh, gw = probs.shape
+        up = np.kron(probs.astype(np.float32), np.ones((math.ceil(h / gh), math.ceil(w / gw)), np.float32))[:h, :w]
+        a = 0.6 * up[..., None]
+        img = img * (1 - a) + np.array([255.0, 30.0, 30.0]) * a
+        if selected is not None:
+            ph, pw = h / gh, w / gw
+            for idx in np.asarray(selected).reshape(-1):
+                r, c = divmod(int(idx), gw)
+                y0, y1, x0, x1 = int(r * ph), int((r + 1) * ph) - 1, int(c * pw), int((c + 1) * pw) - 1
+                for y, x in ((slice(y0, y0 + 1), slice(x0, x1 + 1)), (slice(y1, y1 + 1), slice(x0, x1 + 1)),
+                             (slice(y0, y1 + 1), slice(x0, x0 + 1)), (slice(y0, y1 + 1), slice(x1, x1 + 1))):
+                    img[y, x] = (40.0, 255.0, 40.0)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def overlay_grid(arrays: dict[str, np.ndarray], views: list[str], max_frames: int) -> np.ndarray | None:
+    frames = arrays.get("query_frames")
+    if frames is None or frames.ndim != 5 or len(frames) == 0:
+        return None
+    idx = np.unique(np.linspace(0, len(frames) - 1, min(max_frames, len(frames))).round().astype(int))
+    rows = []
+    for vi, v in enumerate(views):
+        probs, sel = arrays.get(f"aff_probs.{v}"), arrays.get(f"aff_selected.{v}")
+        rows.append(np.concatenate([overlay(frames[i, vi], None if probs is None else probs[i],
+                                            None if sel is None else sel[i]) for i in idx], axis=1))
+    return np.concatenate(rows, axis=0)
+
+
+def summarise(results: dict[int, dict], requested: list[int]) -> dict[str, Any]:
+    done = [results[i] for i in requested if i in results]
+    succ = sum(bool(r["success"]) for r in done)
+    per_task: dict[str, dict[str, Any]] = {}
+    for r in done:
+        t = per_task.setdefault(r["instruction"], {"n": 0, "successes": 0})
+        t["n"] += 1
+        t["successes"] += int(bool(r["success"]))
+    for t in per_task.values():
+        t["success_rate"] = t["successes"] / t["n"]
+        t["ci95"] = list(wilson_interval(t["successes"], t["n"]))
+    steps = sum(r["steps"] for r in done)
+    sim_ms = [r["sim_step_ms_mean"] for r in done if r.get("sim_step_ms_mean") is not None]
+    infer = [r["infer_ms_mean"] for r in done if r.get("infer_ms_mean") is not None]
+    rtt = [r["roundtrip_ms_mean"] for r in done if r.get("roundtrip_ms_mean") is not None]
+    return {
+        "episodes": len(done), "successes": succ,
+        "success_rate": succ / len(done) if done else None,
+        "success_ci95": list(wilson_interval(succ, len(done))),
+        "per_task": dict(sorted(per_task.items())),
+        "lost_episodes": [i for i in requested if i not in results],
+        "sim_steps": steps,
+        "timing": {"sim_step_ms_mean": float(np.mean(sim_ms)) if sim_ms else None,
+                   "infer_ms_mean": float(np.mean(infer)) if infer else None,
+                   "roundtrip_ms_mean": float(np.mean(rtt)) if rtt else None},
+    }
+
+
+def markdown(summary: dict[str, Any], header: str) -> str:
+    def pct(x):
+        return "n/a" if x is None else f"{100 * x:.1f}%"
+
+    lines = [f"### {header}", "", "| task | successes | episodes | success | 95% CI |", "|---|---:|---:|---:|---|"]
+    for name, t in summary["per_task"].items():
+        lines.append(f"| {name} | {t['successes']} | {t['n']} | {pct(t['success_rate'])} | "
+                     f"[{pct(t['ci95'][0])}, {pct(t['ci95'][1])}] |")
+    lo, hi = summary["success_ci95"]
+    lines.append(f"| **all** | **{summary['successes']}** | **{summary['episodes']}** | "
+                 f"**{pct(summary['success_rate'])}** | [{pct(lo)}, {pct(hi)}] |")
+    if summary["lost_episodes"]:
+        lines += ["", f"Lost (never finished, not counted): episodes {summary['lost_episodes']}"]
+    return "\n".join(lines) + "\n"
+
+
+def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
+    from affordvla.checkpoint import checkpoint_config, read_checkpoint
+    from affordvla.serve import server_from_checkpoint
+    from affordvla.sim.workers import EpisodeJob, WorkerPool, sim_python
+
+    t_start = time.perf_counter()
+    ckpt_path = Path(cfg.checkpoint)
+    if not ckpt_path.is_file():
+        raise EvalConfigError(f"checkpoint={cfg.checkpoint!r} does not exist")
+    ckpt = read_checkpoint(ckpt_path)
+    policy_cfg = checkpoint_config(ckpt)
+    if not cfg.protocol.views:
+        cfg.protocol.views = {v: v for v in policy_cfg.data.views}
+    validate(cfg, policy_cfg)
+    python = sim_python()
+    step = int(ckpt.get("global_step", 0))
+    out = Path(cfg.out) if cfg.out else ckpt_path.parent.parent / "eval" / f"{cfg.sim}-step{step}"
+    if (out / "results.json").exists() and not cfg.overwrite:
+        raise EvalConfigError(f"{out}/results.json exists; pass overwrite=true or another out=")
+    if cfg.overwrite and (out / "episodes").exists():
+        import shutil
+
+        shutil.rmtree(out / "episodes")
+    out.mkdir(parents=True, exist_ok=True)
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    del ckpt
+
+    from affordvla_sim.tasks import make_spec, spec_to_dict
+
+    spec = spec_to_dict(make_spec(cfg.task, OmegaConf.to_container(cfg.spec)))
+    episodes = [{"id": i, "seed": int(cfg.seed) + i} for i in range(cfg.trials)]
+    protocol = OmegaConf.to_container(cfg.protocol, resolve=True)
+    server = server_from_checkpoint(ckpt_path, device=cfg.device, num_steps=cfg.num_steps, seed=int(cfg.seed))
+    t_policy = time.perf_counter()
+    server.start()
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=cfg.trials, desc=f"eval {cfg.sim} step {step}", unit="ep", dynamic_ncols=True)
+    succ = [0]
+
+    def on_episode(r: dict) -> None:
+        succ[0] += int(bool(r["success"]))
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(success=f"{succ[0]}/{bar.n}")
+
+    pool = WorkerPool(out, workers=cfg.workers, episode_timeout_s=cfg.episode_timeout_s,
+                      max_restarts=cfg.max_restarts, python=python)
+    job = EpisodeJob(mode="eval", task=cfg.task, spec=spec, episodes=episodes,
+                     extra={"server": server.url, "protocol": protocol,
+                            "rollouts": list(range(min(cfg.videos, cfg.trials)))})
+    t_run = time.perf_counter()
+    try:
+        results = pool.run(job, on_episode=on_episode)
+    finally:
+        server.stop()
+        if bar is not None:
+            bar.close()
+    run_s = time.perf_counter() - t_run
+    summary = summarise(results, [e["id"] for e in episodes])
+    views = list(protocol["views"])
+    fps = int(spec.get("control_freq", 10))
+    media = {"videos": [], "overlays": []}
+    for ep_id in sorted(results):
+        npz = out / "episodes" / f"{ep_id:06d}.npz"
+        if not npz.exists():
+            continue
+        with np.load(npz) as z:
+            arrays = {k: z[k] for k in z.files}
+        if arrays["video"].shape[0]:
+            (out / "videos").mkdir(exist_ok=True)
+            vp = out / "videos" / f"{ep_id:06d}.mp4"
+            write_video(vp, arrays["video"], fps)
+            media["videos"].append(str(vp.relative_to(out)))
+        grid = overlay_grid(arrays, views, cfg.overlay_frames)
+        if grid is not None:
+            from PIL import Image
+
+            (out / "overlays").mkdir(exist_ok=True)
+            op = out / "overlays" / f"{ep_id:06d}.png"
+            tmp = op.with_name(f".{op.name}.tmp.png")
+            Image.fromarray(grid).save(tmp)
+            tmp.replace(op)
+            media["overlays"].append(str(op.relative_to(out)))
+    total_s = time.perf_counter() - t_start
+    report = {
+        "checkpoint": str(ckpt_path.resolve()), "global_step": step, "sim": cfg.sim, "task": cfg.task,
+        **summary,
+        "worker_failures": [f.to_dict() for f in pool.failures],
+        "protocol": protocol, "spec": spec, "seeds": [e["seed"] for e in episodes],
+        "workers": cfg.workers,
+        "wall_s": total_s, "policy_load_s": t_policy - t_start, "episodes_wall_s": run_s,
+        "episodes_per_min": 60.0 * summary["episodes"] / run_s if run_s > 0 else None,
+        "sim_steps_per_s": summary["sim_steps"] / run_s if run_s > 0 else None,
+        "media": media, "config": resolved,
+        "policy": {"experiment": policy_cfg.name, "affordance": policy_cfg.affordance.source,
+                   "pooling": policy_cfg.pooling.name},
+    }
+    atomic_write_text(out / "results.json", json.dumps(report, indent=1))
+    md = markdown(summary, f"{cfg.sim}: {ckpt_path.name} (step {step}), {summary['episodes']} episodes")
+    md += (f"\n{cfg.workers} worker(s): {report['episodes_per_min']:.1f} episodes/min, "
+           f"{report['sim_steps_per_s']:.1f} sim steps/s overall; policy "
+           f"{summary['timing']['infer_ms_mean'] or 0:.1f} ms per chunk. Protocol: {json.dumps(protocol)}\n")
+    if pool.failures:
+        md += "\nWorker failures:\n" + "".join(f"- {f.worker}: {f.reason} (log {f.log})\n" for f in pool.failures)
+    atomic_write_text(out / "results.md", md)
+    report["out"] = str(out)
+    return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        cfg = compose_eval_config(argv)
+        validate(cfg)
+        report = evaluate(cfg)
+    except (EvalConfigError, FileNotFoundError) as exc:
+        print(f"affordvla.evaluate: {exc}", file=sys.stderr)
+        return 2
+    print((Path(report["out"]) / "results.md").read_text())
+    print(f"[affordvla] evaluation written to {report['out']}/results.json")
+    return 0 if report["episodes"] > 0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,205 @@
+"""A sim worker: runs a list of episodes in one simulator process, in the sim venv.
+
+    python -m affordvla_sim.worker JOB.json
+
+The job file (written by ``affordvla.record`` / ``affordvla.evaluate``) is a JSON map:
+    mode          "record" (scripted expert, frames + masks saved) or "eval" (policy server drives)
+    task, spec    task name and spec fields (see affordvla_sim.tasks)
+    episodes      [{"id": int, "seed": int}, ...]; the seed draws the scene (the init-state id)
+    out_dir       where episodes/<id>.json (+ .npz) go; an episode whose .json exists is skipped,
+                  so a restarted worker resumes where a crashed one stopped
+    record:       expert_noise (float), steps_after_success (int)
+    eval:         server (ws URL), protocol {max_steps, wait_steps, execute_steps, views: {policy
+                  view: sim camera}}, rollouts [ids whose frames and affordance are saved]
+
+One JSON line per finished episode goes to stdout (the parent's progress bar); logs go to stderr.
+Every file is written to a temporary name and renamed, so a killed worker leaves no partial file.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from affordvla_sim.tasks import make_expert, make_spec, make_task
+
+
+def _atomic_write(path: Path, write) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        write(fh)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def write_json(path: Path, obj: Any) -> None:
+    _atomic_write(path, lambda fh: fh.write(json.dumps(obj, indent=1).encode()))
+
+
+def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    _atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))
+
+
+def _episode_paths(out_dir: Path, ep_id: int) -> tuple[Path, Path]:
+    d = out_dir / "episodes"
+    return d / f"{ep_id:06d}.json", d / f"{ep_id:06d}.npz"
+
+
+def record_episode(task, name: str, seed: int, noise: float, steps_after_success: int) -> tuple[dict, dict]:
+    task.reset(seed)
+    expert = make_expert(name, task, noise=noise, rng=np.random.default_rng(seed + 1_000_003))
+    views = tuple(task.spec.cameras)
+    frames: dict[str, list] = {v: [] for v in views}
+    masks: dict[str, list] = {v: [] for v in views}
+    states, actions = [], []
+    t0 = time.perf_counter()
+    after = -1
+    for _ in range(task.spec.horizon):
+        imgs, msk = task.render(views), task.target_masks(views)
+        action = expert.act()
+        for v in views:
+            frames[v].append(imgs[v])
+            masks[v].append(msk[v])
+        states.append(task.state())
+        actions.append(action.astype(np.float32))
+        task.step(action)
+        if after < 0 and task.success():
+            after = 0
+        if after >= 0:
+            if after >= steps_after_success:
+                break
+            after += 1
+    arrays = {f"image.{v}": np.stack(frames[v]) for v in views}
+    arrays.update({f"mask.{v}": np.stack(masks[v]) for v in views})
+    arrays["state"] = np.stack(states)
+    arrays["action"] = np.stack(actions)
+    info = {"seed": seed, "instruction": task.instruction, "success": task.success(),
+            "steps": len(actions), "wall_s": time.perf_counter() - t0}
+    return info, arrays
+
+
+def eval_episode(task, client, seed: int, protocol: dict, save: bool) -> tuple[dict, dict | None]:
+    views: dict[str, str] = protocol["views"]
+    max_steps, wait = int(protocol["max_steps"]), int(protocol.get("wait_steps", 0))
+    execute = protocol.get("execute_steps")
+    t0 = time.perf_counter()
+    task.reset(seed)
+    noop = np.zeros(task.action_dim)
+    noop[-1] = -1.0
+    for _ in range(wait):
+        task.step(noop)
+    steps, calls = 0, 0
+    infer_ms, server_ms, roundtrip_ms, sim_ms = [], [], [], []
+    video, query_frames, aff_probs, aff_sel, query_steps = [], [], {v: [] for v in views}, {v: [] for v in views}, []
+    success = task.success()
+    while steps < max_steps and not success:
+        sim_imgs = task.render(tuple(views.values()))
+        if protocol.get("rotate_180"):
+            sim_imgs = {k: np.ascontiguousarray(v[::-1, ::-1]) for k, v in sim_imgs.items()}
+        obs = {"images": {pv: sim_imgs[sv] for pv, sv in views.items()}, "state": task.state(),
+               "instruction": task.instruction}
+        t1 = time.perf_counter()
+        reply = client.infer(obs, return_affordance=save)
+        roundtrip_ms.append((time.perf_counter() - t1) * 1e3)
+        infer_ms.append(float(reply["timing"]["infer_ms"]))
+        server_ms.append(float(reply["timing"]["server_ms"]))
+        calls += 1
+        chunk = np.asarray(reply["actions"], dtype=np.float64)
+        if chunk.ndim != 2 or chunk.shape[1] != task.action_dim:
+            raise RuntimeError(f"policy returned actions of shape {chunk.shape}; the task needs [T, {task.action_dim}]")
+        if save:
+            query_steps.append(steps)
+            query_frames.append(np.stack([obs["images"][pv] for pv in views]))
+            for pv in views:
+                a = (reply.get("affordance") or {}).get(pv)
+                if a is not None:
+                    aff_probs[pv].append(np.asarray(a["probs"], dtype=np.float32))
+                    aff_sel[pv].append(np.asarray(a["selected"], dtype=np.int32))
+        for action in chunk[: execute or len(chunk)]:
+            t2 = time.perf_counter()
+            task.step(action)
+            sim_ms.append((time.perf_counter() - t2) * 1e3)
+            steps += 1
+            if save:
+                video.append(task.render((next(iter(views.values())),))[next(iter(views.values()))])
+            success = task.success()
+            if success or steps >= max_steps:
+                break
+    info = {"seed": seed, "instruction": task.instruction, "success": bool(success), "steps": steps,
+            "policy_calls": calls, "wall_s": time.perf_counter() - t0,
+            "infer_ms_mean": float(np.mean(infer_ms)) if infer_ms else None,
+            "server_ms_mean": float(np.mean(server_ms)) if server_ms else None,
+            "roundtrip_ms_mean": float(np.mean(roundtrip_ms)) if roundtrip_ms else None,
+            "sim_step_ms_mean": float(np.mean(sim_ms)) if sim_ms else None}
+    arrays = None
+    if save:
+        arrays = {"video": np.stack(video) if video else np.zeros((0, task.size, task.size, 3), np.uint8),
+                  "query_frames": np.stack(query_frames) if query_frames else np.zeros((0,), np.uint8),
+                  "query_steps": np.asarray(query_steps, dtype=np.int32)}
+        for pv in views:
+            if aff_probs[pv] and len(aff_probs[pv]) == calls:
+                arrays[f"aff_probs.{pv}"] = np.stack(aff_probs[pv])
+                arrays[f"aff_selected.{pv}"] = np.stack(aff_sel[pv])
+    return info, arrays
+
+
+def run_job(job: dict) -> int:
+    mode = job["mode"]
+    if mode not in ("record", "eval"):
+        raise ValueError(f"job mode must be 'record' or 'eval', got {mode!r}")
+    name = job["task"]
+    spec = make_spec(name, job.get("spec") or {})
+    out_dir = Path(job["out_dir"])
+    (out_dir / "episodes").mkdir(parents=True, exist_ok=True)
+    todo = [e for e in job["episodes"] if not _episode_paths(out_dir, int(e["id"]))[0].exists()]
+    if not todo:
+        return 0
+    t_build = time.perf_counter()
+    task = make_task(name, spec)
+    print(f"worker {os.getpid()}: built {name} in {time.perf_counter() - t_build:.1f}s; "
+          f"{len(todo)} episodes", file=sys.stderr, flush=True)
+    client = None
+    if mode == "eval":
+        from affordvla_client import PolicyClient
+
+        client = PolicyClient(job["server"], timeout=float(job.get("request_timeout_s", 300)))
+    rollouts = set(int(i) for i in job.get("rollouts", []))
+    try:
+        for e in todo:
+            ep_id, seed = int(e["id"]), int(e["seed"])
+            js, npz = _episode_paths(out_dir, ep_id)
+            if mode == "record":
+                info, arrays = record_episode(task, name, seed, float(job.get("expert_noise", 0.0)),
+                                              int(job.get("steps_after_success", 3)))
+            else:
+                info, arrays = eval_episode(task, client, seed, job["protocol"], ep_id in rollouts)
+            info.update({"id": ep_id, "task": name, "worker_pid": os.getpid()})
+            if arrays is not None:
+                write_npz(npz, arrays)
+                info["arrays"] = npz.name
+            write_json(js, info)
+            print(json.dumps({"episode": ep_id, "success": info["success"], "steps": info["steps"]}), flush=True)
+    finally:
+        if client is not None:
+            client.close()
+        task.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 1:
+        print("usage: python -m affordvla_sim.worker JOB.json", file=sys.stderr)
+        return 2
+    job = json.loads(Path(argv[0]).read_text())
+    return run_job(job)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
