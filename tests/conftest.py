@@ -44,3 +44,35 @@ def compose():
         return compose_config([*(TEST_SCALE if scale else []), *overrides])
 
     return _compose
+
+
+def require_sim_python():
+    """The sim venv's python (``make sim-venv``); a missing one fails under CI and skips elsewhere."""
+    from affordvla.sim.workers import sim_python
+
+    try:
+        return sim_python()
+    except FileNotFoundError as exc:
+        if os.environ.get("CI"):
+            pytest.fail(f"CI needs the sim venv: {exc}")
+        pytest.skip(str(exc))
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory):
+    """A real checkpoint of the tiny full model (2 steps on synthetic data, 8-dim state, 7-dim
+    action: the built-in task's spaces), shared by the serving and evaluation tests."""
+    from affordvla.fit import compose_config, run
+
+    run_dir = tmp_path_factory.mktemp("tiny_run")
+    cfg = compose_config([*TEST_SCALE, "experiment=synthetic_afford_vla", "trainer.max_steps=2",
+                          "trainer.val_check_interval=2", "trainer.limit_val_batches=1"])
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        run(cfg, run_dir)
+    finally:
+        torch.set_num_threads(old)
+    path = run_dir / "checkpoints" / "last.ckpt"
+    assert path.is_file()
+    return path

@@ -276,7 +276,6 @@ def parse_args(argv: list[str], cls):
 
 
 def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     try:
         cfg = parse_args(sys.argv[1:] if argv is None else argv, ServeConfig)
         if not cfg.checkpoint:
@@ -286,6 +285,8 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"affordvla.serve: {exc}", file=sys.stderr)
         return 2
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     server = server_from_checkpoint(cfg.checkpoint, cfg.host, cfg.port, cfg.device, cfg.num_steps,
                                     int(cfg.max_request_mb * 1024 * 1024), cfg.seed)
     server.log_every = cfg.log_every
