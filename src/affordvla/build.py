@@ -157,6 +157,10 @@ def build_callbacks(cfg: DictConfig, run_dir: Path, checkpointing: bool = True) 
         ))
     if cb.lr_monitor and cfg.logger.name != "none":
         callbacks.append(LearningRateMonitor(logging_interval="step"))
+    if cb.sim_eval.enabled:
+        from affordvla.training.sim_eval import SimEvalCallback
+
+        callbacks.append(SimEvalCallback.from_config(cb.sim_eval, run_dir))
     return callbacks
 
 

@@ -257,11 +257,35 @@ class LoggerConfig:
 
 
 @dataclass
+class SimEvalConfig:
+    """Closed-loop sim evaluation during training (:mod:`affordvla.training.sim_eval`): every
+    ``every_n_steps`` (and at the end with ``at_end``) a checkpoint file is evaluated by ``command``
+    (default ``python -m affordvla.evaluate``) in a background process; results are logged as
+    ``sim_eval/*`` at the checkpoint's step. ``overrides``: extra ``key=value`` evaluator arguments;
+    ``env``: extra environment variables for it; ``weights_only``: eval checkpoints without optimizer state."""
+
+    enabled: bool = False
+    every_n_steps: int = 1000
+    at_end: bool = True
+    sim: str = "pick_cube"
+    trials: int = 20
+    workers: int = 2
+    seed: int = 1_000_000  # the evaluator's default: scenes disjoint from those `affordvla.record` draws
+    timeout_s: float = 1800.0
+    max_concurrent: int = 1
+    command: Optional[List[str]] = None
+    overrides: List[str] = field(default_factory=list)
+    env: Dict[str, str] = field(default_factory=dict)
+    weights_only: bool = True
+
+
+@dataclass
 class CallbacksConfig:
     checkpoint_every_n_steps: Optional[int] = None
     save_last: bool = True
     save_top_k: int = -1
     lr_monitor: bool = True
+    sim_eval: SimEvalConfig = field(default_factory=SimEvalConfig)
 
 
 @dataclass

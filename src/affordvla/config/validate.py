@@ -141,7 +141,31 @@ def validate(cfg: DictConfig) -> TrainingSchedule:
     if len(cfg.data.views) < 1:
         raise ConfigError("data.views must name at least one camera view")
     _validate_data(cfg.data)
+    if cfg.callbacks.sim_eval.enabled:
+        _validate_sim_eval(cfg.callbacks.sim_eval)
     return schedule
+
+
+def _validate_sim_eval(se: DictConfig) -> None:
+    key = "callbacks.sim_eval"
+    for name in ("every_n_steps", "trials", "workers", "max_concurrent"):
+        if se[name] < 1:
+            raise ConfigError(f"{key}.{name}={se[name]} must be >= 1")
+    if se.timeout_s <= 0:
+        raise ConfigError(f"{key}.timeout_s={se.timeout_s} must be > 0")
+    if not se.sim:
+        raise ConfigError(f"{key}.sim must name a sim task")
+    if se.command is not None and len(se.command) == 0:
+        raise ConfigError(f"{key}.command=[] is empty; null runs python -m affordvla.evaluate")
+    from affordvla.training.sim_eval import RESERVED_KEYS
+
+    for o in se.overrides:
+        name = str(o).split("=", 1)[0].lstrip("+~")
+        if "=" not in str(o):
+            raise ConfigError(f"{key}.overrides entry {o!r} is not key=value")
+        if name in RESERVED_KEYS:
+            fix = "they are set per evaluated step" if name in ("out", "checkpoint") else f"set {key}.{name} instead"
+            raise ConfigError(f"{key}.overrides sets {name!r}, which the callback passes itself; {fix}")
 
 
 def _validate_data(data: DictConfig) -> None:
