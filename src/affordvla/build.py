@@ -157,6 +157,11 @@ def build_callbacks(cfg: DictConfig, run_dir: Path, checkpointing: bool = True) 
         ))
     if cb.lr_monitor and cfg.logger.name != "none":
         callbacks.append(LearningRateMonitor(logging_interval="step"))
+    from affordvla.training.progress import PhaseTimer, StageProgressBar
+
+    callbacks.append(PhaseTimer(run_dir))
+    if cfg.trainer.enable_progress_bar:
+        callbacks.append(StageProgressBar())
     if cb.sim_eval.enabled:
         from affordvla.training.sim_eval import SimEvalCallback
 

@@ -61,8 +61,10 @@ def run(cfg: DictConfig, run_dir: Path | None = None) -> dict:
     from affordvla.data.datamodule import build_datamodule
     from affordvla.training.module import AffordVLAModule
 
-    schedule = validate(cfg)
     run_dir = Path(run_dir or cfg.run_dir)
+    if cfg.record.enabled:
+        _record_dataset(cfg, run_dir)
+    schedule = validate(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
     L.seed_everything(cfg.seed, workers=True, verbose=False)
@@ -80,9 +82,85 @@ def run(cfg: DictConfig, run_dir: Path | None = None) -> dict:
     trainer = build_trainer(cfg, run_dir)
     trainer.fit(module, datamodule=datamodule, ckpt_path=cfg.ckpt_path)
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if getattr(v, "numel", lambda: 1)() == 1}
+    result: dict = {"run_dir": str(run_dir)}
+    if cfg.report.enabled and trainer.is_global_zero:
+        metrics.update(_final_validation(trainer, module, datamodule))
+        result["report"] = str(_write_report(cfg, run_dir, module, datamodule, metrics, schedule))
     atomic_write_text(run_dir / "metrics.json", json.dumps(metrics, indent=1, sort_keys=True))
     ckpt_dir = run_dir / "checkpoints"
-    return {"run_dir": str(run_dir), "metrics": metrics, "checkpoint": str(ckpt_dir / "last.ckpt") if (ckpt_dir / "last.ckpt").exists() else None}
+    result.update(metrics=metrics, checkpoint=str(ckpt_dir / "last.ckpt") if (ckpt_dir / "last.ckpt").exists() else None)
+    return result
+
+
+def _record_dataset(cfg: DictConfig, run_dir: Path) -> None:
+    """``record.enabled``: record or reuse the sim task's dataset, and train on it."""
+    import time
+
+    from affordvla.record import RecordError, ensure_dataset
+    from affordvla.training.progress import record_phase
+
+    if cfg.data.name != "lerobot" or len(cfg.data.sources) != 1:
+        raise ConfigError(f"record.enabled trains on the recorded dataset: it needs data.name=lerobot with one "
+                          f"source (e.g. data=pick_cube), got data.name={cfg.data.name!r} with {len(cfg.data.sources)} sources")
+    rec = OmegaConf.to_container(cfg.record, resolve=True)
+    rec.pop("enabled")
+    if not rec.get("out"):
+        rec.pop("out", None)
+    t0 = time.perf_counter()
+    try:
+        root = ensure_dataset(rec)
+    except RecordError as exc:
+        raise ConfigError(f"record: {exc}") from None
+    run_dir.mkdir(parents=True, exist_ok=True)
+    meta_path = Path(root) / "meta" / "affordvla_record.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    record_phase(run_dir, "record", time.perf_counter() - t0, dataset=str(root),
+                 episodes=meta.get("episodes_kept"), expert_success=(meta.get("expert_success") or {}).get("rate"))
+    cfg.data.sources[0].root = str(root)
+
+
+def _final_validation(trainer, module, datamodule) -> dict[str, float]:
+    """Held-out metrics of the final weights (the report's mask IoU per view, action MSE)."""
+    out = trainer.validate(module, datamodule=datamodule, verbose=False)
+    return {k: float(v) for k, v in (out[0] if out else {}).items()}
+
+
+def _write_report(cfg: DictConfig, run_dir: Path, module, datamodule, metrics: dict, schedule) -> Path:
+    import torch
+
+    from affordvla.report import write_report
+    from affordvla.training.progress import record_phase
+
+    sim_result, sim_status = None, None
+    lines = run_dir / "sim_eval" / "results.jsonl"
+    if lines.exists():
+        entries = [json.loads(x) for x in lines.read_text().splitlines() if x.strip()]
+        if entries:
+            sim_status = max(entries, key=lambda e: (e.get("step", -1), e.get("status") == "ok"))
+            ok = [e for e in entries if e.get("status") == "ok"]
+            if ok:
+                last = max(ok, key=lambda e: e.get("step", -1))
+                res_path = Path(last["out"]) / "results.json"
+                if res_path.exists():
+                    sim_result = json.loads(res_path.read_text())
+                    sim_result["out"] = str(res_path.parent)
+                    record_phase(run_dir, "sim_eval", last.get("wall_s") or sim_result.get("wall_s", 0.0),
+                                 step=sim_result.get("global_step"),
+                                 episodes=sim_result.get("episodes"), workers=sim_result.get("workers"))
+    elif cfg.callbacks.sim_eval.enabled:
+        sim_status = {"status": "no evaluation finished"}
+    val_batch = None
+    try:
+        val_batch = next(iter(datamodule.val_dataloader()))
+    except StopIteration:
+        pass
+    module.policy.eval()
+    with torch.inference_mode():
+        path = write_report(run_dir, final_metrics=metrics, stages=[s.__dict__ for s in schedule.stages],
+                            views=list(cfg.data.views), policy=module.policy, val_batch=val_batch,
+                            sim_result=sim_result, sim_status=sim_status,
+                            targets=OmegaConf.to_container(cfg.report.targets), title=f"affordvla report: {cfg.name}")
+    return path
 
 
 def _hydra_main() -> None:
@@ -105,6 +183,8 @@ def _hydra_main() -> None:
             print(f"affordvla.fit: invalid data: {exc}", file=sys.stderr)
             sys.exit(2)
         print(f"[affordvla] finished: {result['run_dir']}  checkpoint: {result['checkpoint']}")
+        if result.get("report"):
+            print(f"[affordvla] report: {result['report']}")
 
     main()
 

@@ -9,7 +9,7 @@ before any model is built.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional
+from typing import Any, Dict, List, Optional
 
 from omegaconf import MISSING
 
@@ -289,6 +289,35 @@ class CallbacksConfig:
 
 
 @dataclass
+class RecordSectionConfig:
+    """Record (or reuse) a built-in sim task's expert dataset before training and train on it
+    (``affordvla.record.ensure_dataset``): the dataset is reused when its fingerprint matches these
+    settings, re-recorded otherwise, and ``data.sources.0.root`` is pointed at it."""
+
+    enabled: bool = False
+    task: str = "pick_cube"
+    episodes: int = 50
+    out: str = ""  # default <project root>/data/<task>
+    workers: int = 2
+    seed: int = 0
+    expert_noise: float = 0.0
+    codec: str = "av1"
+    spec: Dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class ReportConfig:
+    """The run report (``<run_dir>/report``): results vs targets, loss curves, held-out masks,
+    a rollout, the config and wall time per phase (affordvla.report)."""
+
+    enabled: bool = False
+    #: held-out frames drawn in masks.png
+    mask_samples: int = 6
+    #: targets printed beside the measured values (not asserted)
+    targets: Dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
 class FitConfig:
     name: str = "affordvla"
     seed: int = 0
@@ -305,3 +334,5 @@ class FitConfig:
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     callbacks: CallbacksConfig = field(default_factory=CallbacksConfig)
+    record: RecordSectionConfig = field(default_factory=RecordSectionConfig)
+    report: ReportConfig = field(default_factory=ReportConfig)
