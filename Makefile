@@ -8,9 +8,13 @@ export TRANSFORMERS_OFFLINE := 1
 export WANDB_MODE ?= offline
 export TOKENIZERS_PARALLELISM := false
 
-.PHONY: setup test test-all demo bench bench-loader lerobot-venv clean
+.PHONY: setup sim-venv test test-all demo bench bench-loader lerobot-venv clean
 
-setup: $(STAMP)
+setup: $(STAMP) sim-venv
+
+# The simulator venv (.venv-sim: robosuite + mujoco, no training stack) for affordvla_sim workers
+sim-venv:
+	bash tools/setup_sim_venv.sh
 
 $(STAMP): pyproject.toml requirements/lock.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)

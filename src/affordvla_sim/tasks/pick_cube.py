@@ -149,6 +149,7 @@ class PickCubeTask:
             hard_reset=False,
         )
         self._renderer = None
+        self._scene_option = None
         self.target = 0
         self.instruction = ""
         self.steps = 0
@@ -210,6 +211,9 @@ class PickCubeTask:
             model.vis.quality.offsamples = 0
             self._renderer = mujoco.Renderer(model, self.size, self.size)
             self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+            # geom group 0 holds robosuite's coloured collision geoms; draw the visual meshes only
+            self._scene_option = mujoco.MjvOption()
+            self._scene_option.geomgroup[0] = 0
         return self._renderer
 
     def render(self, views: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
@@ -217,7 +221,7 @@ class PickCubeTask:
         r = self._get_renderer()
         out = {}
         for v in views or self.spec.cameras:
-            r.update_scene(self.env.sim.data._data, camera=CAMERA_NAMES[v])
+            r.update_scene(self.env.sim.data._data, camera=CAMERA_NAMES[v], scene_option=self._scene_option)
             out[v] = r.render().copy()
         return out
 
@@ -231,7 +235,7 @@ class PickCubeTask:
         r.enable_segmentation_rendering()
         try:
             for v in views or self.spec.cameras:
-                r.update_scene(self.env.sim.data._data, camera=CAMERA_NAMES[v])
+                r.update_scene(self.env.sim.data._data, camera=CAMERA_NAMES[v], scene_option=self._scene_option)
                 seg = r.render()  # [..., 0] object id, [..., 1] object type
                 geom = seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)
                 out[v] = geom & np.isin(seg[..., 0], ids)
@@ -256,7 +260,7 @@ class PickCubeTask:
         """The target is lifted `lift_height` above its resting height and no other cube is."""
         rest = self.env.table_offset[2] + self.spec.cube_half_size
         lifted = [self.cube_pos(i)[2] > rest + self.spec.lift_height for i in self.present]
-        return bool(lifted[self.present.index(self.target)]) and sum(lifted) == 1
+        return bool(lifted[self.present.index(self.target)] and sum(lifted) == 1)  # a Python bool (JSON)
 
     def metadata(self) -> dict[str, Any]:
         return {"task": self.name, "spec": dataclasses.asdict(self.spec), "action_dim": self.action_dim,
