@@ -8,7 +8,7 @@ export TRANSFORMERS_OFFLINE := 1
 export WANDB_MODE ?= offline
 export TOKENIZERS_PARALLELISM := false
 
-.PHONY: setup sim-venv test test-all demo bench bench-loader lerobot-venv clean
+.PHONY: setup sim-venv test test-all demo demo-ablations bench bench-loader lerobot-venv clean
 
 setup: $(STAMP) sim-venv
 
@@ -31,7 +31,13 @@ test-all: setup
 	$(PY) -m pytest -q
 
 demo: setup
-	$(PY) -m affordvla.fit experiment=synthetic_afford_vla
+	$(PY) -m affordvla.fit experiment=quickstart
+
+# the CPU ablation rows of the README (same task, data, seeds and evaluation as the demo)
+demo-ablations: setup
+	$(PY) -m affordvla.fit experiment=quickstart pooling=hard name=quickstart_hard
+	$(PY) -m affordvla.fit experiment=quickstart pooling=soft name=quickstart_soft
+	$(PY) -m affordvla.fit experiment=quickstart affordance=none name=quickstart_none
 
 bench: setup
 	$(PY) benchmarks/bench_step_latency.py

@@ -23,9 +23,10 @@ name: quickstart
 record:
   enabled: true
   task: pick_cube
-  episodes: 60
+  episodes: 100
   workers: 2
   seed: 0
+  expert_noise: 0.3   # executed actions perturbed, clean expert labels recorded: recovery data
 # The paper's stage 1 freezes a pretrained VLM; this VLM starts from random weights, so stage 1
 # trains it with the affordance head on the mask loss (action head and W_aff still frozen).
 schedule:
@@ -42,9 +43,14 @@ schedule:
       aff_loss_weight: 0.5
 pooling:
   k: 4
+  # extension (paper: 0): the selection's centroid on the patch grid goes into W_aff with the
+  # pooled feature; the tiny from-scratch model reads 'where to act' from it (README: extensions)
+  position_frequencies: 4
+data:
+  batch_size: 32   # 1.7x the samples/s of 16 on 2 cores
 trainer:
-  max_steps: 1500
-  val_check_interval: 500
+  max_steps: 1600
+  val_check_interval: 800
   enable_progress_bar: true
   num_sanity_val_steps: 0
 callbacks:

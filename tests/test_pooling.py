@@ -242,3 +242,29 @@ def test_pool_mask_small_object_uses_its_best_covered_patch() -> None:
     assert torch.allclose(out.pooled[0], features[0, [1, 3]].mean(0))
     assert out.empty.tolist() == [False, True]
     assert torch.allclose(out.pooled[1], features[1].mean(0))
+
+
+def test_position_features_encode_where_the_selection_lies() -> None:
+    """position_frequencies > 0: identical pooled content at different places gives different
+    embeddings, equal to W_aff(pooled ++ Fourier(centroid)); 0 is the paper's embedder."""
+    from affordvla.models.pooling import AffordanceEmbedder, build_pooling
+
+    torch.manual_seed(0)
+    emb = AffordanceEmbedder(pooling=build_pooling("topk_st", k=1), vis_dim=4, llm_dim=6, grid=(2, 3),
+                             position_frequencies=2)
+    assert emb.w_aff.in_features == 4 + 8
+    feats = torch.ones(2, 6, 4)  # every patch has the same content
+    logits = torch.full((2, 6), -5.0)
+    logits[0, 0] = 5.0  # top-left patch
+    logits[1, 5] = 5.0  # bottom-right patch
+    r, out = emb.from_logits(feats, logits)
+    assert not torch.allclose(r[0], r[1])
+    centre = torch.tensor([-0.5, -2 / 3])  # row, column of patch (0, 0) on a 2x3 grid, in [-1, 1]
+    ang = centre[:, None] * torch.tensor([1.0, 2.0]) * torch.pi
+    expected = emb.w_aff(torch.cat([torch.ones(4), torch.cat([ang.sin(), ang.cos()], -1).flatten()]))
+    torch.testing.assert_close(r[0], expected)
+    plain = AffordanceEmbedder(pooling=build_pooling("topk_st", k=1), vis_dim=4, llm_dim=6)
+    r0, _ = plain.from_logits(feats, logits)
+    torch.testing.assert_close(r0[0], r0[1])  # without them, position is invisible here
+    with pytest.raises(ValueError, match="needs the patch grid"):
+        AffordanceEmbedder(pooling=build_pooling("hard"), vis_dim=4, llm_dim=6, position_frequencies=2)

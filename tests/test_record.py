@@ -14,15 +14,11 @@ import pytest
 
 from affordvla import record as rec
 from affordvla.data.lerobot import LeRobotReader
+from tests.conftest import require_sim_python
 
 
 def _need_sim_venv() -> None:
-    from affordvla.sim.workers import sim_python
-
-    try:
-        sim_python()
-    except FileNotFoundError as exc:
-        pytest.skip(str(exc))
+    require_sim_python()
 
 
 @pytest.fixture(scope="module")

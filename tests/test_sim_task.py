@@ -10,14 +10,11 @@ import textwrap
 
 import pytest
 
+from tests.conftest import require_sim_python
+
 
 def _sim_python():
-    from affordvla.sim.workers import sim_python
-
-    try:
-        return sim_python()
-    except FileNotFoundError as exc:
-        pytest.skip(str(exc))
+    return require_sim_python()
 
 
 def run_sim(code: str, timeout: float = 180.0) -> dict:

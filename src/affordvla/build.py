@@ -70,7 +70,9 @@ def build_policy(cfg: DictConfig, stats: dict[str, Any]) -> AffordVLAPolicy:
     if source.conditions_action:
         p = cfg.pooling
         kwargs = {"hard": dict(threshold=p.threshold), "soft": dict(normalization=p.normalization, tau=p.tau), "topk_st": dict(k=p.k, tau=p.tau)}
-        embedder = AffordanceEmbedder(pooling=build_pooling(p.name, **kwargs.get(p.name, {})), vis_dim=backbone.vis_dim, llm_dim=backbone.llm_dim)
+        embedder = AffordanceEmbedder(pooling=build_pooling(p.name, **kwargs.get(p.name, {})), vis_dim=backbone.vis_dim,
+                                      llm_dim=backbone.llm_dim, grid=backbone.vision.grid,
+                                      position_frequencies=p.position_frequencies)
     ah = cfg.action_head
     action_head = FlowMatchingActionHead(
         cond_dim=backbone.llm_dim,

@@ -107,14 +107,21 @@ def _record_dataset(cfg: DictConfig, run_dir: Path) -> None:
     if not rec.get("out"):
         rec.pop("out", None)
     t0 = time.perf_counter()
+    lines: list[str] = []
+
+    def say(msg: str) -> None:
+        lines.append(msg)
+        print(msg, flush=True)
+
     try:
-        root = ensure_dataset(rec)
+        root = ensure_dataset(rec, log=say)
     except RecordError as exc:
         raise ConfigError(f"record: {exc}") from None
     run_dir.mkdir(parents=True, exist_ok=True)
     meta_path = Path(root) / "meta" / "affordvla_record.json"
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
     record_phase(run_dir, "record", time.perf_counter() - t0, dataset=str(root),
+                 reused=bool(lines) and "reusing" in lines[0],
                  episodes=meta.get("episodes_kept"), expert_success=(meta.get("expert_success") or {}).get("rate"))
     cfg.data.sources[0].root = str(root)
 

@@ -81,7 +81,7 @@ class RecordConfig:
     out: str = _opt("", "dataset folder (default <project root>/data/<task>)")
     workers: int = _opt(1, "simulator worker processes")
     seed: int = _opt(0, "episode i draws its scene with seed + i")
-    expert_noise: float = _opt(0.0, "std of Gaussian noise on the expert's translation commands")
+    expert_noise: float = _opt(0.0, "std of Gaussian noise on the executed translation (the clean expert action is recorded: DART-style recovery data)")
     steps_after_success: int = _opt(3, "frames recorded after the success predicate first holds")
     keep_failed: bool = _opt(False, "keep failed expert episodes in the dataset (they are counted either way)")
     overwrite: bool = _opt(False, "replace an existing dataset at out whose fingerprint differs")

@@ -8,7 +8,8 @@ The job file (written by ``affordvla.record`` / ``affordvla.evaluate``) is a JSO
     episodes      [{"id": int, "seed": int}, ...]; the seed draws the scene (the init-state id)
     out_dir       where episodes/<id>.json (+ .npz) go; an episode whose .json exists is skipped,
                   so a restarted worker resumes where a crashed one stopped
-    record:       expert_noise (float), steps_after_success (int)
+    record:       expert_noise (float: std of the noise added to the executed translation; the
+                  clean expert action is what is recorded), steps_after_success (int)
     eval:         server (ws URL), protocol {max_steps, wait_steps, execute_steps, views: {policy
                   view: sim camera}}, rollouts [ids whose frames and affordance are saved]
 
@@ -53,7 +54,10 @@ def _episode_paths(out_dir: Path, ep_id: int) -> tuple[Path, Path]:
 
 def record_episode(task, name: str, seed: int, noise: float, steps_after_success: int) -> tuple[dict, dict]:
     task.reset(seed)
-    expert = make_expert(name, task, noise=noise, rng=np.random.default_rng(seed + 1_000_003))
+    # DART-style noise: the executed translation is perturbed, the recorded label is the clean
+    # expert action at the state reached, so the data shows how to recover from off-nominal states
+    expert = make_expert(name, task)
+    rng = np.random.default_rng(seed + 1_000_003)
     views = tuple(task.spec.cameras)
     frames: dict[str, list] = {v: [] for v in views}
     masks: dict[str, list] = {v: [] for v in views}
@@ -63,12 +67,15 @@ def record_episode(task, name: str, seed: int, noise: float, steps_after_success
     for _ in range(task.spec.horizon):
         imgs, msk = task.render(views), task.target_masks(views)
         action = expert.act()
+        executed = action.copy()
+        if noise > 0:
+            executed[:3] = np.clip(executed[:3] + rng.normal(0.0, noise, 3), -1.0, 1.0)
         for v in views:
             frames[v].append(imgs[v])
             masks[v].append(msk[v])
         states.append(task.state())
         actions.append(action.astype(np.float32))
-        task.step(action)
+        task.step(executed)
         if after < 0 and task.success():
             after = 0
         if after >= 0:

@@ -87,6 +87,9 @@ class PoolingConfig:
     tau: float = 1.0
     threshold: float = 0.5
     normalization: str = "sigmoid"
+    #: extension (paper: 0): Fourier features of the selection's centroid on the patch grid are
+    #: concatenated to the pooled feature before W_aff (affordvla.models.pooling.AffordanceEmbedder)
+    position_frequencies: int = 0
 
 
 @dataclass

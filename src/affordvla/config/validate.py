@@ -54,6 +54,9 @@ def validate(cfg: DictConfig) -> TrainingSchedule:
         _choice("pooling.normalization", cfg.pooling.normalization, ("sigmoid", "softmax"))
     if cfg.pooling.tau <= 0:
         raise ConfigError(f"pooling.tau={cfg.pooling.tau} must be > 0")
+    if not 0 <= cfg.pooling.position_frequencies <= 16:
+        raise ConfigError(f"pooling.position_frequencies={cfg.pooling.position_frequencies} must lie in [0, 16] "
+                          "(0: the paper's embedder)")
 
     bb = cfg.backbone
     if bb.pretrained_path is None and not bb.allow_random_init:

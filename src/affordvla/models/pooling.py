@@ -211,22 +211,52 @@ class TopKStraightThroughPooling(MaskPooling):
 
 
 class AffordanceEmbedder(nn.Module):
-    """Pooling + W_aff: (P_t [B, N, C_vis], G_t or mask [B, N]) -> r_t [B, C_llm]."""
+    """Pooling + W_aff: (P_t [B, N, C_vis], G_t or mask [B, N]) -> r_t [B, C_llm].
 
-    def __init__(self, *, pooling: MaskPooling, vis_dim: int, llm_dim: int) -> None:
+    ``position_frequencies > 0`` (an extension; the paper's setting is 0) also gives W_aff where
+    the selection lies: the centroid of the pooling weights on the patch ``grid`` (row, column in
+    [-1, 1]) as Fourier features ``sin/cos(2^f pi c)``, f < position_frequencies, concatenated to
+    the pooled feature. A small model trained from scratch reads "where to act" from this directly
+    instead of having to recover it from the pooled content."""
+
+    def __init__(self, *, pooling: MaskPooling, vis_dim: int, llm_dim: int,
+                 grid: tuple[int, int] | None = None, position_frequencies: int = 0) -> None:
         super().__init__()
+        if position_frequencies < 0:
+            raise ValueError(f"position_frequencies must be >= 0, got {position_frequencies}")
+        if position_frequencies and grid is None:
+            raise ValueError("position_frequencies > 0 needs the patch grid")
         self.pooling = pooling
-        self.w_aff = nn.Linear(vis_dim, llm_dim)
+        self.position_frequencies = int(position_frequencies)
+        self.w_aff = nn.Linear(vis_dim + 4 * self.position_frequencies, llm_dim)
+        if self.position_frequencies:
+            gh, gw = grid
+            rows = (torch.arange(gh, dtype=torch.float32) + 0.5) / gh * 2 - 1
+            cols = (torch.arange(gw, dtype=torch.float32) + 0.5) / gw * 2 - 1
+            coords = torch.stack(torch.meshgrid(rows, cols, indexing="ij"), dim=-1).reshape(gh * gw, 2)
+            self.register_buffer("coords", coords, persistent=False)
+            self.register_buffer("freqs", (2.0 ** torch.arange(self.position_frequencies)) * torch.pi, persistent=False)
+
+    def _embed(self, out: PoolingOutput) -> Tensor:
+        x = out.pooled
+        if self.position_frequencies:
+            if out.weights.shape[1] != self.coords.shape[0]:
+                raise ValueError(f"pooling weights cover {out.weights.shape[1]} patches; the position grid has {self.coords.shape[0]}")
+            centroid = out.weights.to(self.coords.dtype) @ self.coords  # [B, 2]
+            ang = centroid.unsqueeze(-1) * self.freqs  # [B, 2, F]
+            pos = torch.cat([ang.sin(), ang.cos()], dim=-1).flatten(1)  # [B, 4F]
+            x = torch.cat([x, pos.to(x.dtype)], dim=-1)
+        return self.w_aff(x)
 
     def from_logits(self, features: Tensor, logits: Tensor) -> tuple[Tensor, PoolingOutput]:
         """r_t = W_aff(pool(P_t, G_t)) with the predicted logits."""
         out = self.pooling(features, logits)
-        return self.w_aff(out.pooled), out
+        return self._embed(out), out
 
     def from_mask(self, features: Tensor, mask: Tensor) -> tuple[Tensor, PoolingOutput]:
         """r_t = W_aff(region mean of P_t under a given mask)."""
         out = self.pooling.pool_mask(features, mask)
-        return self.w_aff(out.pooled), out
+        return self._embed(out), out
 
 
 def build_pooling(name: str, **kwargs) -> MaskPooling:
