@@ -26,7 +26,6 @@ record:
   episodes: 100
   workers: 2
   seed: 0
-  expert_noise: 0.3   # executed actions perturbed, clean expert labels recorded: recovery data
 # The paper's stage 1 freezes a pretrained VLM; this VLM starts from random weights, so stage 1
 # trains it with the affordance head on the mask loss (action head and W_aff still frozen).
 schedule:
@@ -49,8 +48,8 @@ pooling:
 data:
   batch_size: 32   # 1.7x the samples/s of 16 on 2 cores
 trainer:
-  max_steps: 1600
-  val_check_interval: 800
+  max_steps: 1400
+  val_check_interval: 700
   enable_progress_bar: true
   num_sanity_val_steps: 0
 callbacks:
