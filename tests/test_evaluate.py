@@ -147,3 +147,26 @@ def test_a_hung_worker_is_killed_and_its_episodes_rerun(tiny_checkpoint, tmp_pat
         for _ in range(50):
             os.kill(hit[0], 0)  # gone (killed and reaped)
             time.sleep(0.1)
+
+
+def test_hard_pooling_rollouts_with_varying_selection_sizes(tmp_path_factory):
+    """Hard pooling selects a different number of patches at each query; rollouts still save."""
+    require_sim_python()
+    import torch
+
+    from affordvla.fit import compose_config, run
+    from tests.conftest import TEST_SCALE
+
+    run_dir = tmp_path_factory.mktemp("hard_run")
+    cfg = compose_config([*TEST_SCALE, "experiment=synthetic_afford_vla", "pooling=hard", "trainer.max_steps=2",
+                          "trainer.val_check_interval=2", "trainer.limit_val_batches=1"])
+    torch.set_num_threads(1)
+    run(cfg, run_dir)
+    out = tmp_path_factory.mktemp("hard_eval")
+    assert main([f"checkpoint={run_dir / 'checkpoints' / 'last.ckpt'}", "trials=1", "videos=1", f"out={out}", "overwrite=true",
+                 "protocol.max_steps=12", "protocol.execute_steps=2"]) == 0
+    r = json.loads((out / "results.json").read_text())
+    assert r["episodes"] == 1 and r["worker_failures"] == [] and r["media"]["overlays"]
+    with np.load(out / "episodes" / "000000.npz") as z:
+        sel, probs = z["aff_selected.primary"], z["aff_probs.primary"]
+    assert sel.dtype == bool and sel.shape[0] == probs.shape[0] == 6 and sel.shape[1] == probs[0].size

@@ -183,7 +183,7 @@ def overlay_grid(arrays: dict[str, np.ndarray], views: list[str], max_frames: in
     for vi, v in enumerate(views):
         probs, sel = arrays.get(f"aff_probs.{v}"), arrays.get(f"aff_selected.{v}")
         rows.append(np.concatenate([overlay(frames[i, vi], None if probs is None else probs[i],
-                                            None if sel is None else sel[i]) for i in idx], axis=1))
+                                            None if sel is None else np.flatnonzero(sel[i])) for i in idx], axis=1))
     return np.concatenate(rows, axis=0)
 
 

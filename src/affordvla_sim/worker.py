@@ -126,8 +126,11 @@ def eval_episode(task, client, seed: int, protocol: dict, save: bool) -> tuple[d
             for pv in views:
                 a = (reply.get("affordance") or {}).get(pv)
                 if a is not None:
-                    aff_probs[pv].append(np.asarray(a["probs"], dtype=np.float32))
-                    aff_sel[pv].append(np.asarray(a["selected"], dtype=np.int32))
+                    probs = np.asarray(a["probs"], dtype=np.float32)
+                    chosen = np.zeros(probs.size, dtype=bool)  # a mask: hard pooling selects a varying count
+                    chosen[np.asarray(a["selected"], dtype=np.int64)] = True
+                    aff_probs[pv].append(probs)
+                    aff_sel[pv].append(chosen)
         for action in chunk[: execute or len(chunk)]:
             t2 = time.perf_counter()
             task.step(action)
