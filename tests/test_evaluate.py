@@ -65,7 +65,7 @@ def test_checkpoint_mismatch_is_caught(tiny_checkpoint):
         validate(cfg, pcfg)
 
 
-def test_evaluate_a_checkpoint_end_to_end(tiny_checkpoint, tmp_path, capsys):
+def test_evaluate_a_checkpoint_end_to_end(tiny_checkpoint, tmp_path, capsys, monkeypatch):
     require_sim_python()
     import av
 
@@ -92,9 +92,10 @@ def test_evaluate_a_checkpoint_end_to_end(tiny_checkpoint, tmp_path, capsys):
 
     grid = np.asarray(Image.open(out / r["media"]["overlays"][0]))
     assert grid.shape[0] == 2 * 128 and grid.shape[1] % 128 == 0  # a row per view, 128 px frames
-    # the same seeds draw the same scenes: a second run shows the same instructions
+    # the same seeds draw the same scenes: a second run (out relative to the cwd) shows the same instructions
+    monkeypatch.chdir(tmp_path)
     out2 = tmp_path / "eval2"
-    assert main([f"checkpoint={tiny_checkpoint}", "trials=2", "videos=0", f"out={out2}", "protocol.max_steps=1"]) == 0
+    assert main([f"checkpoint={tiny_checkpoint}", "trials=2", "videos=0", "out=eval2", "protocol.max_steps=1"]) == 0
     again = [json.loads((out2 / "episodes" / f"{i:06d}.json").read_text())["instruction"] for i in range(2)]
     assert again == [e["instruction"] for e in episodes]
 

@@ -119,7 +119,7 @@ class WorkerPool:
                  startup_timeout_s: float = 180.0, max_restarts: int = 2, python: Path | None = None):
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
-        self.out_dir = Path(out_dir)
+        self.out_dir = Path(out_dir).absolute()  # workers run with cwd=out_dir
         self.workers = workers
         self.episode_timeout_s = episode_timeout_s
         self.startup_timeout_s = startup_timeout_s
