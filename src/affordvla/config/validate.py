@@ -143,7 +143,8 @@ def validate(cfg: DictConfig) -> TrainingSchedule:
         )
     if len(cfg.data.views) < 1:
         raise ConfigError("data.views must name at least one camera view")
-    _validate_data(cfg.data)
+    # record.enabled: fit records (or reuses) the dataset and points data.sources.0.root at it first
+    _validate_data(cfg.data, recorded=bool(cfg.record.enabled))
     if cfg.callbacks.sim_eval.enabled:
         _validate_sim_eval(cfg.callbacks.sim_eval)
     return schedule
@@ -171,7 +172,7 @@ def _validate_sim_eval(se: DictConfig) -> None:
             raise ConfigError(f"{key}.overrides sets {name!r}, which the callback passes itself; {fix}")
 
 
-def _validate_data(data: DictConfig) -> None:
+def _validate_data(data: DictConfig, recorded: bool = False) -> None:
     _choice("data.normalization.stats", data.normalization.stats, ("meta", "compute"))
     for key in ("action", "state"):
         _choice(f"data.normalization.{key}", data.normalization[key], ("min_max", "mean_std", "identity"))
@@ -186,7 +187,7 @@ def _validate_data(data: DictConfig) -> None:
     from pathlib import Path
 
     for i, src in enumerate(data.sources):
-        if not Path(src.root).is_dir():
+        if not recorded and not Path(src.root).is_dir():
             raise ConfigError(f"data.sources[{i}].root={src.root!r} is not a directory")
         if src.weight <= 0:
             raise ConfigError(f"data.sources[{i}].weight={src.weight} must be > 0")
