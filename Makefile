@@ -37,7 +37,7 @@ demo: setup
 demo-ablations: setup
 	$(PY) -m affordvla.fit experiment=quickstart pooling=hard name=quickstart_hard
 	$(PY) -m affordvla.fit experiment=quickstart pooling=soft name=quickstart_soft
-	$(PY) -m affordvla.fit experiment=quickstart affordance=none name=quickstart_none
+	$(PY) -m affordvla.fit experiment=quickstart_no_affordance
 
 bench: setup
 	$(PY) benchmarks/bench_step_latency.py

@@ -7,7 +7,7 @@
 # CPU ablations (same data, seeds and evaluation):
 #   python -m affordvla.fit experiment=quickstart pooling=hard
 #   python -m affordvla.fit experiment=quickstart pooling=soft
-#   python -m affordvla.fit experiment=quickstart affordance=none
+#   python -m affordvla.fit experiment=quickstart_no_affordance   (affordance=none needs one stage)
 defaults:
   - override /backbone: tiny
   - override /affordance_head: tiny

@@ -18,10 +18,15 @@ def test_quickstart_config_is_the_full_model_on_the_builtin_task(compose):
     assert cfg.record.enabled and cfg.record.task == "pick_cube" and cfg.data.name == "lerobot"
     assert cfg.callbacks.sim_eval.enabled and cfg.callbacks.sim_eval.at_end and cfg.callbacks.sim_eval.trials >= 20
     assert cfg.report.enabled and cfg.report.targets == {"success_rate": 0.5, "mask_iou": 0.5}
-    for option in ("pooling=hard", "pooling=soft", "affordance=none"):  # the README's CPU ablation rows
-        from affordvla.config.validate import validate
+    from affordvla.config.validate import validate
 
-        validate(compose("experiment=quickstart", option, scale=False))
+    for args in (["experiment=quickstart", "pooling=hard"], ["experiment=quickstart", "pooling=soft"],
+                 ["experiment=quickstart_no_affordance"]):  # the README's CPU ablation rows
+        validate(compose(*args, scale=False))
+    none = compose("experiment=quickstart_no_affordance", scale=False)
+    assert none.affordance.source == "none" and len(none.schedule.stages) == 1
+    for key in ("record", "data", "trainer", "callbacks", "optim", "backbone", "action_head", "seed"):
+        assert none[key] == cfg[key], f"{key} differs between quickstart and its no-affordance row"
 
 
 def test_shortened_demo_end_to_end(tmp_path, capsys):
