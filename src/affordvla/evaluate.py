@@ -30,6 +30,7 @@ from omegaconf import MISSING, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from affordvla.config.store import config_dir
+from affordvla.utils.stats import wilson_interval
 from affordvla.utils.io import atomic_write_text
 
 
@@ -89,17 +90,6 @@ def compose_eval_config(argv: list[str]):
         keys = ", ".join(f.name for f in dataclasses.fields(EvalConfig))
         raise EvalConfigError(f"{msg} (valid keys: {keys}; protocol.* {', '.join(f.name for f in dataclasses.fields(ProtocolConfig))})") from None
     return cfg
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """95% Wilson score interval for a binomial proportion (well-behaved at 0 and n)."""
-    if n == 0:
-        return (0.0, 1.0)
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
 
 
 def validate(cfg, policy_cfg=None) -> None:

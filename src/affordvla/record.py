@@ -45,6 +45,7 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 
 import numpy as np
 
+from affordvla.utils.stats import wilson_interval
 from affordvla.utils.io import atomic_write_text
 
 #: Bump when the conversion (layout, columns, metadata) changes: datasets with another version regenerate.
@@ -322,17 +323,6 @@ def _typed_spec(task: str, overrides: Mapping[str, Any]) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------------- statistics
-def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
-    """The 95% Wilson score interval of a binomial proportion (``(0, 1)`` when ``n == 0``)."""
-    if n <= 0:
-        return 0.0, 1.0
-    p = successes / n
-    denom = 1.0 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
 def _fmt_rate(k: int, n: int) -> str:
     lo, hi = wilson_interval(k, n)
     return f"{k}/{n} = {100.0 * k / max(n, 1):.1f}% (95% Wilson CI {100 * lo:.1f}-{100 * hi:.1f}%)"
