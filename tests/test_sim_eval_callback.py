@@ -72,7 +72,9 @@ def _alive(pid: int) -> bool:
 
 
 def test_results_are_logged_at_the_checkpoint_step(compose, tmp_path):
-    trainer, cb = _fit(compose, tmp_path, "trainer.max_steps=4", *_sim_eval_overrides(_fake("ok"), max_concurrent=2))
+    # step 2's evaluation is made slow so that step 4's, running beside it, finishes first
+    trainer, cb = _fit(compose, tmp_path, "trainer.max_steps=4",
+                       *_sim_eval_overrides(_fake("ok", "--slow-step=2"), max_concurrent=2))
     recs = sorted(_records(tmp_path), key=lambda r: r["step"])
     # steps 2 and 4 (at_end adds no second evaluation of step 4)
     assert [(r["step"], r["status"]) for r in recs] == [(2, "ok"), (4, "ok")]
@@ -92,6 +94,7 @@ def test_results_are_logged_at_the_checkpoint_step(compose, tmp_path):
         assert float(r["sim_eval/success_ci95_low"]) == pytest.approx(rate - 0.1)
         assert float(r["sim_eval/success_ci95_high"]) == pytest.approx(rate + 0.1)
         assert float(r["sim_eval/episodes"]) == 10
+    # the newest step's result, not the last evaluation to finish
     assert float(trainer.callback_metrics["sim_eval/success_rate"]) == pytest.approx(0.4)
 
 

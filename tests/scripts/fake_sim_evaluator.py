@@ -7,6 +7,7 @@ must exist and be complete) and writes a ``results.json`` of the evaluator's con
 come from the checkpoint (successes = min(global_step, trials)); ``crash`` prints a message and
 exits 1; ``invalid`` exits 0 after writing a ``results.json`` for another step; ``hang`` starts a
 grandchild, writes both pids to ``DIR/pids.txt`` and sleeps (``--ignore-term``: ignoring SIGTERM).
+``--slow-step=N`` makes an ``ok`` evaluation of step N take 4 s longer (out-of-order finishes).
 """
 
 from __future__ import annotations
@@ -24,9 +25,12 @@ def main(argv: list[str]) -> int:
     mode = "ok"
     args: dict[str, str] = {}
     ignore_term = False
+    slow_step = None
     for a in argv:
         if a.startswith("--mode="):
             mode = a.split("=", 1)[1]
+        elif a.startswith("--slow-step="):
+            slow_step = int(a.split("=", 1)[1])
         elif a == "--ignore-term":
             ignore_term = True
         else:
@@ -61,6 +65,8 @@ def main(argv: list[str]) -> int:
     ckpt = read_checkpoint(args["checkpoint"])
     assert any(k.startswith("policy.") for k in ckpt["state_dict"]), "no policy weights in the checkpoint"
     step = int(ckpt["global_step"])
+    if step == slow_step:  # finish after evaluations of later steps
+        time.sleep(4.0)
     trials = int(args["trials"])
     successes = min(step, trials)
     rate = successes / trials

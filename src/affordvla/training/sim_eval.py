@@ -281,6 +281,7 @@ class SimEvalCallback(L.Callback):
         self._resumed: dict[str, Any] | None = None
         self._last_poll = 0.0
         self._warned_behind = False
+        self._latest_logged_step = -1  # concurrent evaluations finish in any order
         self._disabled_reason: str | None = None
 
     @classmethod
@@ -595,10 +596,13 @@ class SimEvalCallback(L.Callback):
                 logger.save()
             except Exception as exc:  # a logger's failure must not end training
                 warnings.warn(f"sim eval: {type(logger).__name__} could not log step {step}: {exc}", SimEvalWarning, stacklevel=2)
+        if step < self._latest_logged_step:  # an older step finished after a newer one: keep the newer
+            return
+        self._latest_logged_step = step
         try:
             import torch
 
-            for k, v in metrics.items():  # the latest result, e.g. for fit's metrics.json
+            for k, v in metrics.items():  # the newest step's result, e.g. for fit's metrics.json
                 trainer.callback_metrics[k] = torch.tensor(v)
         except Exception:  # noqa: BLE001 - best effort only
             pass
