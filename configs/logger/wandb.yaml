@@ -1,4 +1,7 @@
 name: wandb
 project: affordvla
-# offline unless a wandb login is configured and offline=false
-offline: true
+# null: online when you are logged in (WANDB_API_KEY or `wandb login`), else offline (runs land in
+# <run_dir>/wandb; `wandb sync` them later). true / false force offline / online.
+offline: null
+entity: null
+group: null

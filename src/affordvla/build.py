@@ -118,19 +118,29 @@ def checkpoint_meta(cfg: DictConfig, policy: AffordVLAPolicy) -> dict[str, Any]:
     }
 
 
-def build_loggers(cfg: DictConfig, run_dir: Path) -> list:
+def build_loggers(cfg: DictConfig, run_dir: Path, resume: dict[str, Any] | None = None) -> list:
+    """The configured logger. ``resume`` (:func:`affordvla.training.resume.stored_run_info` of the
+    checkpoint being resumed): the CSV log continues after the checkpoint's step, wandb reopens its run id."""
     from lightning.pytorch import loggers as pl_loggers
 
     name = cfg.logger.name
     if name == "none":
         return []
+    resume = resume or {}
     if name == "csv":
-        return [pl_loggers.CSVLogger(save_dir=str(run_dir), name="logs", version="")]
+        from affordvla.training.loggers import ResumableCSVLogger
+
+        return [ResumableCSVLogger(save_dir=str(run_dir), name="logs", version="", resume_step=resume.get("global_step"))]
     if name == "tensorboard":
         return [pl_loggers.TensorBoardLogger(save_dir=str(run_dir), name="tb", version="")]
     import os
 
-    offline = cfg.logger.offline or not (os.environ.get("WANDB_API_KEY") or Path.home().joinpath(".netrc").exists())
+    offline = (not wandb_logged_in()) if cfg.logger.offline is None else bool(cfg.logger.offline)
+    os.environ.setdefault("WANDB_DIR", str(run_dir))
+    run_id = (resume.get("logger_ids") or {}).get("WandbLogger")
+    extra: dict[str, Any] = {"id": run_id, "resume": "allow"} if run_id else {}
+    if cfg.logger.entity:
+        extra["entity"] = cfg.logger.entity
     return [
         pl_loggers.WandbLogger(
             project=cfg.logger.project,
@@ -138,18 +148,36 @@ def build_loggers(cfg: DictConfig, run_dir: Path) -> list:
             save_dir=str(run_dir),
             offline=offline,
             tags=list(cfg.logger.tags),
+            group=cfg.logger.group or None,
             config=OmegaConf.to_container(cfg, resolve=True),
+            log_model=False,
+            **extra,
         )
     ]
 
 
+def wandb_logged_in() -> bool:
+    """A wandb API key in the environment or a ``wandb login`` entry in ~/.netrc."""
+    import os
+
+    if os.environ.get("WANDB_API_KEY"):
+        return True
+    netrc = Path(os.environ.get("NETRC", Path.home() / ".netrc"))
+    try:
+        return "wandb" in netrc.read_text()
+    except OSError:
+        return False
+
+
 def build_callbacks(cfg: DictConfig, run_dir: Path, checkpointing: bool = True) -> list:
-    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+    from lightning.pytorch.callbacks import LearningRateMonitor
+
+    from affordvla.training.resume import StepCheckpoint
 
     cb = cfg.callbacks
     callbacks: list = []
     if checkpointing:
-        callbacks.append(ModelCheckpoint(
+        callbacks.append(StepCheckpoint(
             dirpath=str(run_dir / "checkpoints"),
             filename="step{step:07d}",
             auto_insert_metric_name=False,
@@ -161,6 +189,9 @@ def build_callbacks(cfg: DictConfig, run_dir: Path, checkpointing: bool = True) 
         callbacks.append(LearningRateMonitor(logging_interval="step"))
     from affordvla.training.progress import PhaseTimer, StageProgressBar
 
+    from affordvla.training.resume import ExactResume
+
+    callbacks.append(ExactResume())
     callbacks.append(PhaseTimer(run_dir))
     if cfg.trainer.enable_progress_bar:
         callbacks.append(StageProgressBar())
@@ -171,18 +202,28 @@ def build_callbacks(cfg: DictConfig, run_dir: Path, checkpointing: bool = True) 
     return callbacks
 
 
-def build_trainer(cfg: DictConfig, run_dir: Path, extra_callbacks: tuple = (), checkpointing: bool = True, **overrides):
+def build_trainer(cfg: DictConfig, run_dir: Path, extra_callbacks: tuple = (), checkpointing: bool = True,
+                  resume: dict[str, Any] | None = None, **overrides):
     """A Lightning Trainer from ``cfg.trainer``; ``extra_callbacks`` are appended to the configured ones."""
     import lightning as L
 
     t = cfg.trainer
     strategy: Any = t.strategy
-    if isinstance(strategy, str) and strategy.startswith("ddp") and any(st.freeze for st in cfg.schedule.stages):
-        # stages freeze parts after DDP wraps the model: frozen parameters get no gradient
-        from lightning.pytorch.strategies import DDPStrategy
+    plugins: list = []
+    if strategy == "deepspeed":
+        from affordvla.training.strategies import build_deepspeed_strategy
 
-        start = "spawn" if "spawn" in strategy else "popen"
-        strategy = DDPStrategy(find_unused_parameters=True, start_method=start)
+        strategy = build_deepspeed_strategy(t)  # DeepSpeed writes its own (atomic, see there) checkpoint folders
+    else:
+        from affordvla.training.resume import AtomicCheckpointIO
+
+        plugins.append(AtomicCheckpointIO())
+        if isinstance(strategy, str) and strategy.startswith("ddp") and any(st.freeze for st in cfg.schedule.stages):
+            # stages freeze parts after DDP wraps the model: frozen parameters get no gradient
+            from lightning.pytorch.strategies import DDPStrategy
+
+            start = "spawn" if "spawn" in strategy else "popen"
+            strategy = DDPStrategy(find_unused_parameters=True, start_method=start)
     kwargs: dict[str, Any] = dict(
         accelerator=t.accelerator,
         devices=t.devices,
@@ -202,10 +243,13 @@ def build_trainer(cfg: DictConfig, run_dir: Path, extra_callbacks: tuple = (), c
         enable_progress_bar=t.enable_progress_bar,
         benchmark=t.benchmark,
         default_root_dir=str(run_dir),
-        logger=build_loggers(cfg, run_dir) or False,
+        logger=build_loggers(cfg, run_dir, resume) or False,
         callbacks=build_callbacks(cfg, run_dir, checkpointing) + list(extra_callbacks),
         enable_checkpointing=checkpointing,
         enable_model_summary=False,
+        plugins=plugins or None,
+        # the data loaders split and resume their own order across ranks (affordvla.data.sampler)
+        use_distributed_sampler=False,
     )
     kwargs.update(overrides)
     return L.Trainer(**kwargs)

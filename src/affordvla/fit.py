@@ -62,6 +62,7 @@ def run(cfg: DictConfig, run_dir: Path | None = None) -> dict:
     from affordvla.training.module import AffordVLAModule
 
     run_dir = Path(run_dir or cfg.run_dir)
+    ckpt_path, run_dir = _resume_target(cfg, run_dir)
     if cfg.record.enabled:
         _record_dataset(cfg, run_dir)
     schedule = validate(cfg)
@@ -79,8 +80,16 @@ def run(cfg: DictConfig, run_dir: Path | None = None) -> dict:
     n_params = sum(p.numel() for p in policy.parameters())
     log.info("run dir %s | %.2fM parameters | schedule %s", run_dir, n_params / 1e6,
              ", ".join(f"{s.name}[{s.start}:{s.end}] pool={s.pool_with}" for s in schedule.stages))
-    trainer = build_trainer(cfg, run_dir)
-    trainer.fit(module, datamodule=datamodule, ckpt_path=cfg.ckpt_path)
+    resume_info = None
+    if ckpt_path is not None:
+        from affordvla.training.resume import stored_run_info
+
+        resume_info = stored_run_info(ckpt_path)
+    trainer = build_trainer(cfg, run_dir, resume=resume_info)
+    if trainer.is_global_zero:
+        _print_batch_plan(cfg, trainer, ckpt_path)
+    # weights_only: a checkpoint holds tensors and plain containers only; nothing arbitrary is unpickled
+    trainer.fit(module, datamodule=datamodule, ckpt_path=str(ckpt_path) if ckpt_path else None, weights_only=True)
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if getattr(v, "numel", lambda: 1)() == 1}
     result: dict = {"run_dir": str(run_dir)}
     if cfg.report.enabled and trainer.is_global_zero:
@@ -88,8 +97,52 @@ def run(cfg: DictConfig, run_dir: Path | None = None) -> dict:
         result["report"] = str(_write_report(cfg, run_dir, module, datamodule, metrics, schedule))
     atomic_write_text(run_dir / "metrics.json", json.dumps(metrics, indent=1, sort_keys=True))
     ckpt_dir = run_dir / "checkpoints"
-    result.update(metrics=metrics, checkpoint=str(ckpt_dir / "last.ckpt") if (ckpt_dir / "last.ckpt").exists() else None)
+    last = ckpt_dir / "last.ckpt"
+    if last.is_dir() and cfg.trainer.deepspeed.consolidate_at_end:
+        trainer.strategy.barrier("affordvla_before_consolidate")
+        if trainer.is_global_zero:
+            from affordvla.training.strategies import consolidate
+
+            consolidate(last, ckpt_dir / "last.consolidated.ckpt")
+        trainer.strategy.barrier("affordvla_after_consolidate")
+        last = ckpt_dir / "last.consolidated.ckpt"
+    result.update(metrics=metrics, checkpoint=str(last) if last.exists() else None)
     return result
+
+
+def _resume_target(cfg: DictConfig, run_dir: Path) -> tuple[Path | None, Path]:
+    """(checkpoint to resume from or None, run dir to write into). ``resume=auto`` continues the
+    newest earlier run of the same name in its own folder."""
+    if cfg.ckpt_path:
+        path = Path(cfg.ckpt_path)
+        if not path.exists():
+            raise ConfigError(f"ckpt_path={cfg.ckpt_path!r} does not exist")
+        return path, run_dir
+    if cfg.resume != "auto":
+        return None, run_dir
+    from affordvla.training.resume import find_resume_checkpoint
+
+    found = find_resume_checkpoint(run_dir, cfg.name)
+    if found is None:
+        log.info("resume=auto: no earlier checkpoint of %r; starting fresh in %s", cfg.name, run_dir)
+        return None, run_dir
+    target = found.parent.parent
+    if target != run_dir:
+        log.info("resume=auto: continuing %s from %s", target, found)
+        print(f"[affordvla] resume=auto: continuing {target} from {found.name}", flush=True)
+    return found, target
+
+
+def _print_batch_plan(cfg: DictConfig, trainer, ckpt_path: Path | None) -> None:
+    per_device = cfg.data.batch_size
+    world = trainer.world_size
+    accum = trainer.accumulate_grad_batches
+    msg = (f"[affordvla] effective batch size {per_device * world * accum} = {per_device} per device x {world} "
+           f"device(s) x {accum} accumulation step(s); strategy {type(trainer.strategy).__name__}, "
+           f"precision {cfg.trainer.precision}")
+    if ckpt_path is not None:
+        msg += f"; resuming from {ckpt_path}"
+    print(msg, flush=True)
 
 
 def _record_dataset(cfg: DictConfig, run_dir: Path) -> None:

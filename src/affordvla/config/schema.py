@@ -230,11 +230,28 @@ class OptimConfig:
 
 
 @dataclass
+class DeepSpeedConfig:
+    """ZeRO settings used when ``trainer.strategy=deepspeed`` (:mod:`affordvla.training.strategies`).
+    Gradient accumulation and clipping come from the trainer keys, not from here."""
+
+    stage: int = 2
+    offload_optimizer: bool = False
+    overlap_comm: bool = True
+    contiguous_gradients: bool = True
+    allgather_bucket_size: int = 200_000_000
+    reduce_bucket_size: int = 200_000_000
+    # consolidate the final sharded checkpoint into one file (checkpoints/last.consolidated.ckpt) at the end
+    consolidate_at_end: bool = True
+
+
+@dataclass
 class TrainerConfig:
     accelerator: str = "cpu"
     devices: int = 1
     num_nodes: int = 1
+    # auto | ddp | ddp_spawn | deepspeed (ZeRO, see trainer.deepspeed) | any Lightning strategy name
     strategy: str = "auto"
+    deepspeed: DeepSpeedConfig = field(default_factory=DeepSpeedConfig)
     precision: str = "32-true"
     max_steps: int = 200
     fast_dev_run: int = 0
@@ -255,8 +272,14 @@ class LoggerConfig:
 
     name: str = "csv"
     project: str = "affordvla"
-    offline: bool = True
+    # wandb: null = online when a login exists (WANDB_API_KEY or `wandb login`'s ~/.netrc), else offline;
+    # true/false force it. Offline runs sync later with `wandb sync <run_dir>/wandb/offline-run-*`
+    offline: Optional[bool] = None
+    entity: Optional[str] = None
+    group: Optional[str] = None
     tags: List[str] = field(default_factory=list)
+    # log mask overlay images of the first validation batch every validation (wandb / tensorboard)
+    log_images: bool = True
 
 
 @dataclass
@@ -325,7 +348,11 @@ class FitConfig:
     name: str = "affordvla"
     seed: int = 0
     run_dir: str = "runs/default"
+    # resume from this checkpoint (weights, optimizer, LR schedule, RNG, data position, stage, logger run id)
     ckpt_path: Optional[str] = None
+    # never | auto: auto resumes from <run_dir>/checkpoints/last.ckpt, else from the newest last.ckpt
+    # of an earlier run of the same name (runs/<name>/*/), else starts fresh
+    resume: str = "never"
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     affordance_head: AffordanceHeadConfig = field(default_factory=AffordanceHeadConfig)
     pooling: PoolingConfig = field(default_factory=PoolingConfig)

@@ -5,6 +5,8 @@ Each failure names the config key, the offending value and what would fix it.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from omegaconf import DictConfig
 
 from affordvla.data.datamodule import DATASETS
@@ -24,7 +26,7 @@ class ConfigError(ValueError):
 
 def _choice(key: str, value: str, valid) -> None:
     if value not in valid:
-        raise ConfigError(f"{key}={value!r} is not a valid choice; valid choices: {', '.join(valid)}")
+        raise ConfigError(f"{key}={value!r} is not a valid choice; valid choices: {', '.join(map(str, valid))}")
 
 
 def vision_spec(cfg: DictConfig) -> VisionInputSpec:
@@ -50,6 +52,23 @@ def validate(cfg: DictConfig) -> TrainingSchedule:
     _choice("backbone.dtype", cfg.backbone.dtype, DTYPES)
     _choice("backbone.attn_implementation", cfg.backbone.attn_implementation, ATTN)
     _choice("logger.name", cfg.logger.name, LOGGERS)
+    _choice("resume", cfg.resume, ("never", "auto"))
+    if cfg.resume == "auto" and cfg.ckpt_path:
+        raise ConfigError(f"resume=auto and ckpt_path={cfg.ckpt_path!r} both say where to resume from; set only one")
+    if cfg.ckpt_path and not Path(cfg.ckpt_path).exists():
+        raise ConfigError(f"ckpt_path={cfg.ckpt_path!r} does not exist (resume needs a checkpoint written by affordvla.fit)")
+    t = cfg.trainer
+    if t.strategy.startswith("deepspeed"):
+        if t.strategy != "deepspeed":
+            raise ConfigError(f"trainer.strategy={t.strategy!r}: use trainer.strategy=deepspeed with trainer.deepspeed.stage "
+                              "(or trainer=deepspeed_zero2)")
+        _choice("trainer.deepspeed.stage", t.deepspeed.stage, (1, 2))
+        if t.precision not in ("32-true", "32", "bf16-mixed", "16-mixed"):
+            raise ConfigError(f"trainer.precision={t.precision!r} with DeepSpeed: use bf16-mixed (GPU) or 32-true (CPU)")
+        if t.accelerator == "cpu" and t.precision != "32-true":
+            raise ConfigError(f"trainer.precision={t.precision!r} on CPU: DeepSpeed's CPU path trains in 32-true")
+    if t.accumulate_grad_batches < 1:
+        raise ConfigError(f"trainer.accumulate_grad_batches={t.accumulate_grad_batches} must be >= 1")
     if cfg.pooling.name == "soft":
         _choice("pooling.normalization", cfg.pooling.normalization, ("sigmoid", "softmax"))
     if cfg.pooling.tau <= 0:

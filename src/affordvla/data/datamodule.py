@@ -10,6 +10,7 @@ from affordvla.config.schema import ActionHeadConfig, DataConfig
 import logging
 
 from affordvla.data.batch import collate_batch
+from affordvla.data.sampler import ResumableDataLoader, ResumableSampler
 from affordvla.data.synthetic import SyntheticAffordanceDataset
 from affordvla.registry import Registry
 
@@ -67,17 +68,7 @@ class SyntheticDataModule(L.LightningDataModule):
         return batch
 
     def _loader(self, dataset, batch_size: int, shuffle: bool) -> DataLoader:
-        gen = torch.Generator().manual_seed(self.cfg.seed)
-        return DataLoader(
-            dataset,
-            batch_size=batch_size,
-            shuffle=shuffle,
-            num_workers=self.cfg.num_workers,
-            collate_fn=self._collate,
-            generator=gen if shuffle else None,
-            drop_last=shuffle and len(dataset) >= batch_size,
-            persistent_workers=self.cfg.num_workers > 0,
-        )
+        return resumable_loader(dataset, batch_size, self.cfg, self._collate, shuffle=shuffle, train=shuffle)
 
     def train_dataloader(self) -> DataLoader:
         return self._loader(self.train_set, self.cfg.batch_size, shuffle=True)
@@ -166,9 +157,8 @@ class LeRobotDataModule(L.LightningDataModule):
         from torch.utils.data import ConcatDataset, WeightedRandomSampler
 
         train, _ = self._datasets()
-        gen = torch.Generator().manual_seed(self.cfg.seed)
         if len(train) == 1:
-            dataset, sampler, shuffle = train[0], None, True
+            dataset, weights = train[0], None
         else:
             empty = [str(src.root) for ds, src in zip(train, self.cfg.sources) if len(ds) == 0]
             if empty:
@@ -179,22 +169,36 @@ class LeRobotDataModule(L.LightningDataModule):
             dataset = ConcatDataset(train)
             total = sum(s.weight for s in self.cfg.sources)
             weights = torch.cat([torch.full((len(ds),), src.weight / total / max(len(ds), 1)) for ds, src in zip(train, self.cfg.sources)])
-            sampler, shuffle = WeightedRandomSampler(weights, num_samples=len(dataset), replacement=True, generator=gen), False
         if len(dataset) == 0:
             from affordvla.data.lerobot import DatasetFormatError
 
             raise DatasetFormatError("no training frames left after the episode split / skipping")
-        return DataLoader(dataset, batch_size=self.cfg.batch_size, shuffle=shuffle, sampler=sampler,
-                          generator=gen if shuffle else None, num_workers=self.cfg.num_workers, collate_fn=self._collate,
-                          drop_last=len(dataset) >= self.cfg.batch_size, persistent_workers=self.cfg.num_workers > 0)
+        return resumable_loader(dataset, self.cfg.batch_size, self.cfg, self._collate, shuffle=True, train=True, weights=weights)
 
     def val_dataloader(self) -> DataLoader:
         from torch.utils.data import ConcatDataset
 
         _, val = self._datasets()
         dataset = ConcatDataset(val)
-        return DataLoader(dataset, batch_size=self.cfg.val_batch_size, shuffle=False, num_workers=self.cfg.num_workers,
-                          collate_fn=self._collate, persistent_workers=self.cfg.num_workers > 0)
+        return resumable_loader(dataset, self.cfg.val_batch_size, self.cfg, self._collate, shuffle=False, train=False)
+
+
+def resumable_loader(dataset, batch_size: int, data: DataConfig, collate, *, shuffle: bool, train: bool,
+                     weights: torch.Tensor | None = None) -> ResumableDataLoader:
+    """A loader whose order depends only on ``data.seed`` and the epoch, split across ranks by the
+    sampler (the Trainer's ``use_distributed_sampler`` is off), and resumable mid-epoch."""
+    sampler = ResumableSampler(len(dataset), seed=data.seed, shuffle=shuffle, weights=weights)
+    return ResumableDataLoader(
+        dataset,
+        sampler=sampler,
+        batch_size=batch_size,
+        drop_last=train and len(sampler) >= batch_size,
+        num_workers=data.num_workers,
+        collate_fn=collate,
+        persistent_workers=data.num_workers > 0,
+        # worker base seeds come from this generator, never from the global RNG the model draws from
+        generator=torch.Generator().manual_seed(data.seed),
+    )
 
 
 def build_datamodule(data: DataConfig, action_head: ActionHeadConfig) -> L.LightningDataModule:

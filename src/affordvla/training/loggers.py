@@ -1,0 +1,61 @@
+"""Loggers that continue a resumed run instead of starting it over."""
+
+from __future__ import annotations
+
+import csv
+import os
+from pathlib import Path
+
+from lightning.pytorch.loggers import CSVLogger
+from lightning.pytorch.loggers.csv_logs import ExperimentWriter
+from lightning.pytorch.loggers.logger import rank_zero_experiment
+
+
+class _ContinuingWriter(ExperimentWriter):
+    """Keeps the rows of an existing ``metrics.csv`` up to ``keep_until_step`` (the resumed
+    checkpoint's step; later rows were logged after it and are logged again) and appends."""
+
+    def __init__(self, log_dir: str, keep_until_step: int) -> None:
+        self.keep_until_step = int(keep_until_step)
+        super().__init__(log_dir)
+
+    def _check_log_dir_exists(self) -> None:
+        path = Path(self.metrics_file_path)
+        if not path.is_file():
+            return
+        with open(path, newline="") as fh:
+            reader = csv.DictReader(fh)
+            keys = list(reader.fieldnames or [])
+            rows = [r for r in reader if not r.get("step") or int(float(r["step"])) <= self.keep_until_step]
+        tmp = path.with_name(f".{path.name}.tmp")
+        with open(tmp, "w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=keys)
+            writer.writeheader()
+            writer.writerows(rows)
+        os.replace(tmp, path)
+        self.metrics_keys = sorted(keys)
+        if keys != self.metrics_keys:  # our writer keeps the header sorted; match it for later appends
+            self._rewrite_with_new_header(self.metrics_keys)
+
+
+class ResumableCSVLogger(CSVLogger):
+    """``CSVLogger`` that, when ``resume_step`` is set, continues ``metrics.csv`` (Lightning's own
+    deletes the earlier rows)."""
+
+    def __init__(self, *args, resume_step: int | None = None, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._resume_step = resume_step
+
+    @property
+    @rank_zero_experiment
+    def experiment(self):
+        if self._experiment is not None:
+            return self._experiment
+        if self._resume_step is None:
+            return super().experiment
+        self._fs.makedirs(self.root_dir, exist_ok=True)
+        self._experiment = _ContinuingWriter(self.log_dir, self._resume_step)
+        return self._experiment
+
+
+__all__ = ["ResumableCSVLogger"]

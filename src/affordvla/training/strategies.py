@@ -1,0 +1,120 @@
+"""DeepSpeed ZeRO through Lightning, on GPU and (for CI and laptops) on CPU.
+
+``trainer.strategy=deepspeed`` (or ``trainer=deepspeed_zero2``) builds :class:`AffordDeepSpeedStrategy`:
+
+* Lightning's :class:`~lightning.pytorch.strategies.DeepSpeedStrategy` refuses a CPU accelerator.
+  This subclass accepts one: it sets up the environment the way DDP does, skips the CUDA
+  device-index check, and uses gloo. ZeRO-2 then really shards optimizer state and gradients
+  across CPU processes (DeepSpeed's CPU accelerator), so CI exercises the sharded path.
+* Gradient accumulation and clipping come from the Trainer (``trainer.accumulate_grad_batches``,
+  ``trainer.gradient_clip_val``); Lightning writes them into the DeepSpeed config.
+* Checkpoints are DeepSpeed folders (``<name>.ckpt/checkpoint/*.pt``). Each is written into a
+  temporary folder and swapped in when every rank has finished, so a crash while saving leaves
+  the previous checkpoint usable. :func:`consolidate` turns a folder into one ordinary
+  checkpoint file for evaluation and serving (``python -m affordvla.consolidate``), and
+  :func:`affordvla.checkpoint.read_checkpoint` does that on the fly for a folder.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+from lightning.pytorch.strategies import DDPStrategy, DeepSpeedStrategy
+
+log = logging.getLogger("affordvla")
+
+
+class AffordDeepSpeedStrategy(DeepSpeedStrategy):
+    strategy_name = "affordvla_deepspeed"
+
+    def _on_cpu(self) -> bool:
+        from lightning.pytorch.accelerators import CPUAccelerator
+
+        return isinstance(self.accelerator, CPUAccelerator)
+
+    def setup_environment(self) -> None:
+        if self._on_cpu():
+            DDPStrategy.setup_environment(self)  # accelerator device setup + our setup_distributed
+        else:
+            super().setup_environment()
+
+    def setup_distributed(self) -> None:
+        if not self._on_cpu():
+            return super().setup_distributed()
+        from lightning.fabric.utilities.seed import reset_seed
+
+        reset_seed()
+        self.set_world_ranks()
+        self._init_deepspeed_distributed()
+
+    def _get_process_group_backend(self) -> str:
+        return "gloo" if self._on_cpu() else super()._get_process_group_backend()
+
+    # ----------------------------------------------------------------- checkpoints
+    def save_checkpoint(self, checkpoint: dict, filepath, storage_options: Any | None = None) -> None:
+        target = Path(self.broadcast(str(filepath)))
+        tmp = target.with_name(f".{target.name}.tmp")
+        if self.is_global_zero and tmp.exists():
+            shutil.rmtree(tmp)
+        self.barrier("affordvla_ckpt_tmp_clean")
+        super().save_checkpoint(checkpoint, tmp, storage_options)
+        self.barrier("affordvla_ckpt_written")
+        if self.is_global_zero:
+            old = target.with_name(f".{target.name}.old")
+            if old.exists():
+                shutil.rmtree(old)
+            if target.exists():
+                os.replace(target, old)
+            os.replace(tmp, target)
+            if old.exists():
+                shutil.rmtree(old)
+        self.barrier("affordvla_ckpt_swapped")
+
+
+def build_deepspeed_strategy(trainer_cfg) -> AffordDeepSpeedStrategy:
+    ds = trainer_cfg.deepspeed
+    return AffordDeepSpeedStrategy(
+        stage=int(ds.stage),
+        offload_optimizer=bool(ds.offload_optimizer),
+        overlap_comm=bool(ds.overlap_comm),
+        contiguous_gradients=bool(ds.contiguous_gradients),
+        allgather_bucket_size=int(ds.allgather_bucket_size),
+        reduce_bucket_size=int(ds.reduce_bucket_size),
+    )
+
+
+def is_deepspeed_checkpoint(path: str | Path) -> bool:
+    path = Path(path)
+    return path.is_dir() and any(path.glob("checkpoint/mp_rank_*_model_states.pt"))
+
+
+def consolidate(checkpoint_dir: str | Path, out: str | Path) -> Path:
+    """One checkpoint file (fp32 ``state_dict`` + all of Lightning's and affordvla's metadata)
+    from a DeepSpeed checkpoint folder, written atomically."""
+    from lightning.pytorch.utilities.deepspeed import convert_zero_checkpoint_to_fp32_state_dict
+
+    checkpoint_dir, out = Path(checkpoint_dir), Path(out)
+    if not is_deepspeed_checkpoint(checkpoint_dir):
+        raise FileNotFoundError(f"{checkpoint_dir} is not a DeepSpeed checkpoint folder (no checkpoint/mp_rank_*_model_states.pt)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp")
+    convert_zero_checkpoint_to_fp32_state_dict(str(checkpoint_dir), str(tmp))
+    # the converter keeps DeepSpeed's own bookkeeping (a pickled engine config); drop it so the
+    # file loads with weights_only, and drop the sharded optimizer references
+    ckpt = torch.load(str(tmp), map_location="cpu", weights_only=False)
+    keep = {k: v for k, v in ckpt.items() if k not in ("ds_config", "ds_version", "optimizer_states", "lr_schedulers",
+                                                       "buffer_names", "param_shapes", "frozen_param_shapes",
+                                                       "shared_params", "frozen_param_fragments")}
+    keep["consolidated_from"] = str(checkpoint_dir)
+    torch.save(keep, str(tmp))
+    os.replace(tmp, out)
+    log.info("consolidated %s -> %s", checkpoint_dir, out)
+    return out
+
+
+__all__ = ["AffordDeepSpeedStrategy", "build_deepspeed_strategy", "consolidate", "is_deepspeed_checkpoint"]
