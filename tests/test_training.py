@@ -69,14 +69,15 @@ def test_lr_groups_carry_their_learning_rates(compose):
     cfg = compose("optim=adamw", "optim.warmup_ratio=null", "optim.warmup_steps=0", "trainer.max_steps=10")
     module, _, _ = _parts(cfg)
     opt = module.configure_optimizers()["optimizer"]
-    lrs = {g["name"]: g["lr"] for g in opt.param_groups}
-    assert lrs == {"vlm": 1e-5, "action_head": 1e-4, "rest": 2.5e-5}
+    lrs = {g["name"]: g["initial_lr"] for g in opt.param_groups}  # peaks (stage 1 runs frozen parts at LR 0)
+    assert lrs == {"vlm": 1e-5, "action_head": 1e-4, "w_aff": 2.5e-5, "affordance_head": 2.5e-5, "aff_queries": 2.5e-5}
     assert opt.defaults["betas"] == (0.9, 0.95)
     parts = module.policy.parameter_groups()
     by_group = {g["name"]: {id(p) for p in g["params"]} for g in opt.param_groups}
     assert by_group["vlm"] == {id(p) for p in parts["vlm"]}
     assert by_group["action_head"] == {id(p) for p in parts["action_head"]}
-    assert by_group["rest"] == {id(p) for n in ("w_aff", "affordance_head", "aff_queries") for p in parts[n]}
+    for n in ("w_aff", "affordance_head", "aff_queries"):
+        assert by_group[n] == {id(p) for p in parts[n]}
     # every trainable parameter is in exactly one group
     assert sum(len(v) for v in by_group.values()) == len({id(p) for p in module.policy.parameters() if p.requires_grad})
 
@@ -93,6 +94,11 @@ def test_lr_schedule_warms_up_and_decays_to_min_per_stage(compose):
     assert f[2] > f[5] > f[9] >= cfg.optim.min_lr  # cosine down within stage 1
     assert f[10] == pytest.approx(peak / 2)  # stage 2 warms up again
     assert f[19] == pytest.approx(cfg.optim.min_lr, rel=0.2)
+    # the parts stage 1 freezes have LR 0 there (exact freezing under sharded optimizers), not in stage 2
+    for part in schedule.stages[0].freeze:
+        assert lr_factor(3, peak, cfg.optim, schedule, part) == 0.0
+        assert lr_factor(12, peak, cfg.optim, schedule, part) == pytest.approx(lr_factor(12, peak, cfg.optim, schedule))
+    assert lr_factor(3, peak, cfg.optim, schedule, "affordance_head") == lr_factor(3, peak, cfg.optim, schedule)
 
 
 def test_stage_one_action_loss_has_no_graph(compose):

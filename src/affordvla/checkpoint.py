@@ -13,13 +13,32 @@ from affordvla.training.module import CHECKPOINT_KEY
 
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    """A checkpoint file loaded with ``weights_only`` (no arbitrary unpickling). A DeepSpeed
+    checkpoint folder is consolidated first, once, into ``<name>.consolidated.ckpt`` beside it."""
     path = Path(path)
+    if path.is_dir():
+        path = consolidated_path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
     ckpt = torch.load(str(path), map_location="cpu", weights_only=True)
     if CHECKPOINT_KEY not in ckpt:
         raise KeyError(f"{path}: no '{CHECKPOINT_KEY}' metadata; not an affordvla checkpoint")
     return ckpt
+
+
+def consolidated_path(folder: Path) -> Path:
+    """The single-file form of a DeepSpeed checkpoint folder, made (atomically) if missing or stale."""
+    from affordvla.training.strategies import consolidate, is_deepspeed_checkpoint
+
+    if not is_deepspeed_checkpoint(folder):
+        raise FileNotFoundError(f"checkpoint {str(folder)!r} is a folder but not a DeepSpeed checkpoint "
+                                "(no checkpoint/mp_rank_*_model_states.pt inside)")
+    out = folder.with_name(folder.name[: -len(".ckpt")] if folder.name.endswith(".ckpt") else folder.name)
+    out = out.with_name(out.name + ".consolidated.ckpt")
+    newest = max(p.stat().st_mtime for p in folder.rglob("*") if p.is_file())
+    if not out.is_file() or out.stat().st_mtime < newest:
+        consolidate(folder, out)
+    return out
 
 
 def checkpoint_config(ckpt: dict[str, Any]) -> DictConfig:

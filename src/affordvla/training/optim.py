@@ -1,4 +1,11 @@
-"""AdamW with LR groups (VLM / action head / rest) and a per-stage warmup + cosine schedule."""
+"""AdamW with one param group per freezable part and a per-stage warmup + cosine schedule.
+
+LRs: ``vlm`` -> ``optim.lr_vlm``, ``action_head`` -> ``optim.lr_action_head``, the rest (``w_aff``,
+``affordance_head``, ``aff_queries``) -> ``optim.lr_rest``. A part a stage freezes also has LR 0 in
+that stage: with plain optimizers its parameters get no gradient anyway, but a sharded optimizer
+(DeepSpeed ZeRO) fills missing gradients with zeros, and AdamW's decoupled weight decay would then
+move "frozen" weights. LR 0 keeps them exactly where they are under every strategy.
+"""
 
 from __future__ import annotations
 
@@ -10,26 +17,25 @@ from torch import nn
 from affordvla.config.schema import OptimConfig
 from affordvla.training.schedule import TrainingSchedule
 
-GROUP_LR = {"vlm": "lr_vlm", "action_head": "lr_action_head", "rest": "lr_rest"}
+GROUP_LR = {"vlm": "lr_vlm", "action_head": "lr_action_head", "w_aff": "lr_rest", "affordance_head": "lr_rest",
+            "aff_queries": "lr_rest"}
 
 
 def lr_groups(parts: dict[str, list[nn.Parameter]], cfg: OptimConfig) -> list[dict]:
-    """Param groups named ``vlm``, ``action_head``, ``rest`` (W_aff, affordance head, <AFF> queries)."""
-    buckets = {
-        "vlm": parts["vlm"],
-        "action_head": parts["action_head"],
-        "rest": parts["w_aff"] + parts["affordance_head"] + parts["aff_queries"],
-    }
+    """One param group per part (``vlm``, ``action_head``, ``w_aff``, ``affordance_head``, ``aff_queries``)."""
     return [
-        {"name": name, "params": params, "lr": getattr(cfg, GROUP_LR[name]), "initial_lr": getattr(cfg, GROUP_LR[name])}
-        for name, params in buckets.items()
-        if params
+        {"name": name, "params": parts[name], "lr": getattr(cfg, key), "initial_lr": getattr(cfg, key)}
+        for name, key in GROUP_LR.items()
+        if parts.get(name)
     ]
 
 
-def lr_factor(step: int, peak: float, cfg: OptimConfig, schedule: TrainingSchedule) -> float:
-    """Multiplier of ``peak`` at global ``step``: linear warmup, then cosine to ``min_lr``, per stage."""
+def lr_factor(step: int, peak: float, cfg: OptimConfig, schedule: TrainingSchedule, part: str | None = None) -> float:
+    """Multiplier of ``peak`` at global ``step``: linear warmup, then cosine to ``min_lr``, per
+    stage; 0 for a ``part`` the stage freezes."""
     stage = schedule.stage_at(step)
+    if part is not None and part in stage.freeze:
+        return 0.0
     local = step - stage.start
     warmup = schedule.warmup_steps(stage, cfg.warmup_steps, cfg.warmup_ratio)
     if local < warmup:
@@ -45,6 +51,6 @@ def build_optimizer(parts: dict[str, list[nn.Parameter]], cfg: OptimConfig, sche
     if len(cfg.betas) != 2:
         raise ValueError(f"optim.betas={list(cfg.betas)} must have two values")
     opt = torch.optim.AdamW(groups, betas=tuple(cfg.betas), eps=cfg.eps, weight_decay=cfg.weight_decay)
-    lambdas = [lambda step, peak=g["lr"]: lr_factor(step, peak, cfg, schedule) for g in groups]
+    lambdas = [lambda step, peak=g["lr"], part=g["name"]: lr_factor(step, peak, cfg, schedule, part) for g in groups]
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambdas)
     return opt, sched

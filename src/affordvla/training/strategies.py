@@ -52,6 +52,13 @@ class AffordDeepSpeedStrategy(DeepSpeedStrategy):
         self.set_world_ranks()
         self._init_deepspeed_distributed()
 
+    @property
+    def root_device(self) -> torch.device:
+        # DeepSpeed reads the device index as the process's device rank; a plain "cpu" has none
+        if self._on_cpu():
+            return torch.device("cpu", self.local_rank)
+        return super().root_device
+
     def _get_process_group_backend(self) -> str:
         return "gloo" if self._on_cpu() else super()._get_process_group_backend()
 

@@ -1,0 +1,134 @@
+"""DeepSpeed ZeRO-2 through Lightning on CPU processes (gloo): the sharded path CI can run.
+
+Each run is the real CLI (``python -m affordvla.fit trainer=deepspeed_zero2_cpu``); with 2 devices
+Lightning launches the second process itself. DeepSpeed compiles its shared-memory comm op once
+(~40 s) into ``.cache/torch_extensions``.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import lightning as L
+import pytest
+import torch
+
+from affordvla.checkpoint import checkpoint_config, load_policy, read_checkpoint
+from affordvla.config.validate import ConfigError, validate
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "TORCH_EXTENSIONS_DIR": str(ROOT / ".cache" / "torch_extensions"),
+       "OMP_NUM_THREADS": "1"}
+# stage 1 (VLM, action head and W_aff frozen) is steps 1-2; weight decay large enough that a
+# frozen-but-decayed weight would show
+COMMON = ["trainer=deepspeed_zero2_cpu", "trainer.enable_progress_bar=false", "trainer.limit_val_batches=0",
+          "trainer.log_every_n_steps=1", "logger=csv", "callbacks.checkpoint_every_n_steps=2", "trainer.max_steps=4",
+          "schedule.stages.0.fraction=null", "schedule.stages.0.steps=2", "optim.warmup_ratio=null", "optim.warmup_steps=0",
+          "optim.weight_decay=0.1", "data.batch_size=4"]
+
+
+def _fit(run_dir: Path, *overrides: str, timeout: int = 420) -> subprocess.CompletedProcess:
+    proc = subprocess.run([sys.executable, "-m", "affordvla.fit", *COMMON, f"run_dir={run_dir}", *overrides], cwd=ROOT, env=ENV,
+                          capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    return proc
+
+
+def _losses(run_dir: Path) -> dict[int, float]:
+    with open(run_dir / "logs" / "metrics.csv") as fh:
+        return {int(r["step"]): float(r["train/loss"]) for r in csv.DictReader(fh) if r.get("train/loss")}
+
+
+@pytest.fixture(scope="module")
+def two_process_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("zero2") / "straight"
+    proc = _fit(run, "trainer.devices=2")
+    return run, proc
+
+
+def test_two_process_zero2_trains_shards_and_consolidates(two_process_run):
+    run, proc = two_process_run
+    assert "effective batch size 8 = 4 per device x 2 device(s) x 1 accumulation step(s); strategy AffordDeepSpeedStrategy" in proc.stdout
+    folder = run / "checkpoints" / "last.ckpt"
+    shards = sorted(p.name for p in (folder / "checkpoint").iterdir())
+    # ZeRO-2: one optimizer-state shard per process, one copy of the model states
+    assert shards == ["mp_rank_00_model_states.pt", "zero_pp_rank_0_mp_rank_00_optim_states.pt",
+                      "zero_pp_rank_1_mp_rank_00_optim_states.pt"]
+    assert not list((run / "checkpoints").glob(".*tmp")), "a temporary checkpoint folder was left behind"
+    single = run / "checkpoints" / "last.consolidated.ckpt"
+    ckpt = torch.load(single, weights_only=True)  # the consolidated file needs no unpickling of objects
+    assert ckpt["global_step"] == 4 and "affordvla" in ckpt and "optimizer_states" not in ckpt
+    policy, cfg = load_policy(single)
+    assert cfg.trainer.strategy == "deepspeed" and cfg.trainer.devices == 2
+    assert all(torch.isfinite(p).all() for p in policy.parameters())
+    assert len(_losses(run)) == 4
+
+
+def test_frozen_parts_stay_exactly_frozen_under_zero2(two_process_run):
+    """ZeRO fills the gradients of frozen parameters with zeros; with AdamW's weight decay they would
+    drift during stage 1. Their LR is 0 in the stage that freezes them, so they are bit-identical."""
+    from affordvla.build import build_policy
+    from affordvla.data.datamodule import build_datamodule
+
+    run, _ = two_process_run
+    ckpt = read_checkpoint(run / "checkpoints" / "step0000002.ckpt")  # a folder: consolidated on the fly
+    assert (run / "checkpoints" / "step0000002.consolidated.ckpt").is_file()
+    cfg = checkpoint_config(ckpt)
+    L.seed_everything(cfg.seed, workers=True, verbose=False)  # as fit does before building the policy
+    init = build_policy(cfg, build_datamodule(cfg.data, cfg.action_head).stats()).state_dict()
+    after = {k[len("policy."):]: v for k, v in ckpt["state_dict"].items()}
+    frozen = [k for k in init if k.startswith(("backbone.model.", "action_head.", "embedder."))]
+    trained = [k for k in init if k.startswith("affordance_head.")]
+    assert frozen and trained
+    moved = [k for k in frozen if not torch.equal(init[k], after[k])]
+    assert not moved, f"stage 1 moved frozen weights: {moved[:5]}"
+    assert any(not torch.equal(init[k], after[k]) for k in trained), "the affordance head did not train in stage 1"
+
+
+def test_two_process_zero2_resume_matches_the_straight_run(two_process_run, tmp_path):
+    run, _ = two_process_run
+    resumed = tmp_path / "resumed"
+    proc = _fit(resumed, "trainer.devices=2", f"ckpt_path={run / 'checkpoints' / 'step0000002.ckpt'}")
+    assert "resuming from" in proc.stdout
+    straight, again = _losses(run), _losses(resumed)
+    assert sorted(again) == [2, 3], again  # Lightning's CSV step column counts from 0: steps 3 and 4
+    for step in again:
+        assert again[step] == straight[step], f"step {step + 1}: {again[step]!r} != {straight[step]!r}"
+    assert read_checkpoint(resumed / "checkpoints" / "last.ckpt")["global_step"] == 4
+
+
+def test_one_process_zero2_with_gradient_accumulation_from_the_trainer(tmp_path):
+    proc = _fit(tmp_path, "trainer.devices=1", "trainer.accumulate_grad_batches=2", "trainer.max_steps=2", "schedule=one_stage_pred",
+                "callbacks.checkpoint_every_n_steps=null", "schedule.stages.0.fraction=null", "schedule.stages.0.steps=null")
+    assert "effective batch size 8 = 4 per device x 1 device(s) x 2 accumulation step(s)" in proc.stdout
+    ckpt = read_checkpoint(tmp_path / "checkpoints" / "last.ckpt")
+    assert ckpt["global_step"] == 2
+    # Lightning put the Trainer's accumulation (not a JSON) into DeepSpeed's config
+    model_states = torch.load(tmp_path / "checkpoints" / "last.ckpt" / "checkpoint" / "mp_rank_00_model_states.pt",
+                              weights_only=False)
+    assert model_states["ds_config"]["gradient_accumulation_steps"] == 2
+    assert model_states["ds_config"]["zero_optimization"]["stage"] == 2
+    out = subprocess.run([sys.executable, "-m", "affordvla.consolidate", f"checkpoint={tmp_path / 'checkpoints' / 'last.ckpt'}",
+                          f"out={tmp_path / 'one.ckpt'}"], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "step 2" in out.stdout and read_checkpoint(tmp_path / "one.ckpt")["global_step"] == 2
+
+
+@pytest.mark.parametrize("overrides, needle", [
+    (("trainer.strategy=deepspeed_stage_2",), "use trainer.strategy=deepspeed"),
+    (("trainer=deepspeed_zero2_cpu", "trainer.precision=bf16-mixed"), "DeepSpeed's CPU path trains in 32-true"),
+    (("trainer=deepspeed_zero2_cpu", "trainer.deepspeed.stage=3"), "trainer.deepspeed.stage=3 is not a valid choice"),
+])
+def test_bad_deepspeed_settings_fail_before_training(compose, overrides, needle):
+    with pytest.raises(ConfigError, match=needle):
+        validate(compose(*overrides))
+
+
+def test_consolidate_cli_rejects_a_non_deepspeed_path(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "affordvla.consolidate", f"checkpoint={tmp_path}"], cwd=ROOT, env=ENV,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "not a DeepSpeed checkpoint folder" in out.stderr
