@@ -186,7 +186,11 @@ def build_callbacks(cfg: DictConfig, run_dir: Path, checkpointing: bool = True) 
             save_top_k=cb.save_top_k,
         ))
     if cb.lr_monitor and cfg.logger.name != "none":
-        callbacks.append(LearningRateMonitor(logging_interval="step"))
+        callbacks.append(LearningRateMonitor(logging_interval="step"))  # one curve per param group (part)
+    if cfg.logger.log_images and cfg.logger.name in ("wandb", "tensorboard"):
+        from affordvla.training.image_logger import MaskImageLogger
+
+        callbacks.append(MaskImageLogger())
     from affordvla.training.progress import PhaseTimer, StageProgressBar
 
     from affordvla.training.resume import ExactResume

@@ -110,9 +110,10 @@ def mask_grid(policy, batch: dict, max_samples: int = 6) -> np.ndarray | None:
         out = policy.predict_action(sub, generator=torch.Generator().manual_seed(0))
     if "affordance_logits" not in out:
         return None
-    probs = torch.sigmoid(out["affordance_logits"]).numpy()
+    probs = torch.sigmoid(out["affordance_logits"].float()).cpu().numpy()
     sel = out.get("selection")
-    images = sub["images"]
+    sel = None if sel is None else sel.float().cpu()
+    images = sub["images"].cpu()
     if images.dtype != torch.uint8:
         images = (images.float().clamp(0, 1) * 255).to(torch.uint8) if images.float().max() <= 1.0 else images.to(torch.uint8)
     images = images.permute(0, 1, 3, 4, 2).numpy()
@@ -125,7 +126,7 @@ def mask_grid(policy, batch: dict, max_samples: int = 6) -> np.ndarray | None:
             chosen = None if w is None else np.flatnonzero(w > 0)
             cell = overlay(images[i, v], probs[i, v], chosen)
             if gt is not None:
-                g = gt[i, v].float().numpy()
+                g = gt[i, v].float().cpu().numpy()
                 if g.shape != cell.shape[:2]:
                     g = np.asarray(torch.nn.functional.interpolate(torch.from_numpy(g)[None, None], size=cell.shape[:2],
                                                                    mode="nearest")[0, 0])
