@@ -110,7 +110,11 @@ def test_stage_one_action_loss_has_no_graph(compose):
     assert out.loss_aff.requires_grad
 
 
-@pytest.mark.parametrize("name", sorted(experiment_files()))
+# the paper-scale runs (4B backbone, GPUs) get a dry run instead: tests/test_paper_experiments.py
+PAPER_SCALE = {"libero_afford_vla", "bridge_afford_vla"}
+
+
+@pytest.mark.parametrize("name", sorted(set(experiment_files()) - PAPER_SCALE))
 def test_fast_dev_run_every_experiment_file(compose, tmp_path, name):
     cfg = compose(f"experiment={name}", "trainer.fast_dev_run=2", "logger=none")
     result = run(cfg, tmp_path)

@@ -120,6 +120,8 @@ class StageConfig:
     freeze: List[str] = field(default_factory=list)
     act_loss_weight: float = 1.0
     aff_loss_weight: float = 0.5
+    # LR warmup of this stage; null: optim.warmup_steps / optim.warmup_ratio
+    warmup_steps: Optional[int] = None
 
 
 @dataclass
@@ -353,6 +355,10 @@ class FitConfig:
     # never | auto: auto resumes from <run_dir>/checkpoints/last.ckpt, else from the newest last.ckpt
     # of an earlier run of the same name (runs/<name>/*/), else starts fresh
     resume: str = "never"
+    # check everything that can be checked without training (config, data if present, the model's
+    # shapes and parameter groups on the meta device, the strategy and batch plan), write
+    # <run_dir>/dry_run.json, and exit
+    dry_run: bool = False
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     affordance_head: AffordanceHeadConfig = field(default_factory=AffordanceHeadConfig)
     pooling: PoolingConfig = field(default_factory=PoolingConfig)

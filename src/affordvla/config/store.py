@@ -2,8 +2,9 @@
 
 Layout (repository root): ``configs/`` holds one folder per config group and ``fit.yaml``;
 ``experiments/`` and ``ablations/`` hold experiment files (``# @package _global_``), both
-selected as ``experiment=NAME``. They are registered in Hydra's ConfigStore under the group
-``experiment``, so Hydra itself lists every valid name when one is mistyped.
+selected as ``experiment=NAME`` (``*.sweep.yaml`` files there are wandb sweeps, not experiments).
+They are registered in Hydra's ConfigStore under the group ``experiment``, so Hydra itself lists
+every valid name when one is mistyped.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 from affordvla.config.schema import FitConfig
 
 EXPERIMENT_DIRS = ("experiments", "ablations")
+SWEEP_SUFFIX = ".sweep.yaml"
 _REPO_ROOT = Path(__file__).resolve().parents[3]
 _PACKAGED_ROOT = Path(__file__).resolve().parents[1] / "_resources"
 
@@ -48,6 +50,8 @@ def experiment_files() -> dict[str, Path]:
     found: dict[str, Path] = {}
     for sub in EXPERIMENT_DIRS:
         for path in sorted((root / sub).glob("*.yaml")):
+            if path.name.endswith(SWEEP_SUFFIX):  # wandb sweep files (affordvla.sweep), not experiments
+                continue
             if path.stem in found:
                 raise ValueError(f"experiment {path.stem!r} is defined twice: {found[path.stem]} and {path}")
             found[path.stem] = path

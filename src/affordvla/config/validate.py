@@ -44,8 +44,9 @@ def vision_spec(cfg: DictConfig) -> VisionInputSpec:
         raise ConfigError(str(exc)) from None
 
 
-def validate(cfg: DictConfig) -> TrainingSchedule:
-    """Raise :class:`ConfigError` on the first problem; returns the resolved schedule."""
+def validate(cfg: DictConfig, check_data_paths: bool = True) -> TrainingSchedule:
+    """Raise :class:`ConfigError` on the first problem; returns the resolved schedule.
+    ``check_data_paths=False`` (dry runs away from the data) skips only the dataset-folder checks."""
     _choice("pooling.name", cfg.pooling.name, POOLING.names())
     _choice("affordance.source", cfg.affordance.source, AFFORDANCE_SOURCES.names())
     _choice("data.name", cfg.data.name, DATASETS.names())
@@ -163,7 +164,7 @@ def validate(cfg: DictConfig) -> TrainingSchedule:
     if len(cfg.data.views) < 1:
         raise ConfigError("data.views must name at least one camera view")
     # record.enabled: fit records (or reuses) the dataset and points data.sources.0.root at it first
-    _validate_data(cfg.data, recorded=bool(cfg.record.enabled))
+    _validate_data(cfg.data, recorded=bool(cfg.record.enabled) or not check_data_paths)
     if cfg.callbacks.sim_eval.enabled:
         _validate_sim_eval(cfg.callbacks.sim_eval)
     return schedule

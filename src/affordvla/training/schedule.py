@@ -26,6 +26,7 @@ class Stage:
     freeze: tuple[str, ...]
     act_loss_weight: float
     aff_loss_weight: float
+    warmup_steps: int | None = None  # this stage's LR warmup (overrides optim.warmup_steps / warmup_ratio)
 
     @property
     def length(self) -> int:
@@ -69,7 +70,11 @@ class TrainingSchedule:
                 raise ValueError(f"{where}: unknown freeze targets {bad}; valid: {', '.join(FREEZABLE)}")
             if st.act_loss_weight < 0 or st.aff_loss_weight < 0:
                 raise ValueError(f"{where}: loss weights must be >= 0")
-            stages.append(Stage(i, st.name, start, start + length, st.pool_with, tuple(st.freeze), st.act_loss_weight, st.aff_loss_weight))
+            warm = st.get("warmup_steps") if hasattr(st, "get") else getattr(st, "warmup_steps", None)
+            if warm is not None and warm < 0:
+                raise ValueError(f"{where}: warmup_steps={warm} must be >= 0")
+            stages.append(Stage(i, st.name, start, start + length, st.pool_with, tuple(st.freeze), st.act_loss_weight,
+                                st.aff_loss_weight, None if warm is None else int(warm)))
             start += length
         if start > max_steps:
             raise ValueError(
@@ -89,6 +94,8 @@ class TrainingSchedule:
         return any(s.pool_with == "gt" for s in self.stages)
 
     def warmup_steps(self, stage: Stage, warmup_steps: int | None, warmup_ratio: float | None) -> int:
+        if stage.warmup_steps is not None:
+            return stage.warmup_steps
         if warmup_steps is not None:
             return int(warmup_steps)
         return int(math.floor((warmup_ratio or 0.0) * stage.length))
