@@ -132,3 +132,32 @@ def test_consolidate_cli_rejects_a_non_deepspeed_path(tmp_path):
     out = subprocess.run([sys.executable, "-m", "affordvla.consolidate", f"checkpoint={tmp_path}"], cwd=ROOT, env=ENV,
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "not a DeepSpeed checkpoint folder" in out.stderr
+
+
+def test_torchrun_launch_script_runs_two_zero2_processes(tmp_path):
+    """The documented torchrun route (Lightning's TorchElasticEnvironment), one node, 2 CPU ranks."""
+    env = {**ENV, "NNODES": "1", "GPUS": "2", "RUN_DIR": str(tmp_path / "run"), "MASTER_PORT": "29517"}
+    proc = subprocess.run(["bash", str(ROOT / "tools" / "cluster" / "torchrun_train.sh"), "trainer=deepspeed_zero2_cpu",
+                           "trainer.max_steps=2", "schedule=one_stage_pred", "trainer.enable_progress_bar=false",
+                           "trainer.limit_val_batches=0", "data.batch_size=4"],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=420)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    assert "effective batch size 8 = 4 per device x 2 device(s)" in proc.stdout
+    assert proc.stdout.count("[affordvla] finished") == 1  # rank 0 only
+    shards = sorted(p.name for p in (tmp_path / "run" / "checkpoints" / "last.ckpt" / "checkpoint").glob("zero_pp_rank_*"))
+    assert len(shards) == 2
+
+
+def test_slurm_environment_is_lightnings_own(compose, tmp_path, monkeypatch):
+    """Under srun, Lightning's SLURMEnvironment supplies ranks and the master address to our strategy."""
+    from lightning.fabric.plugins.environments import SLURMEnvironment
+
+    from affordvla.build import build_trainer
+
+    for k, v in dict(SLURM_NTASKS="1", SLURM_NTASKS_PER_NODE="1", SLURM_JOB_NAME="affordvla", SLURM_JOB_ID="42",
+                     SLURM_NODELIST="node7", SLURM_PROCID="0", SLURM_LOCALID="0", SLURM_NODEID="0").items():
+        monkeypatch.setenv(k, v)
+    cfg = compose("trainer=deepspeed_zero2_cpu", "trainer.devices=1", "logger=none")
+    trainer = build_trainer(cfg, tmp_path, checkpointing=False)
+    env = trainer.strategy.cluster_environment
+    assert isinstance(env, SLURMEnvironment) and env.main_address == "node7" and env.global_rank() == 0
