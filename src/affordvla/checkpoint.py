@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -47,20 +48,102 @@ def checkpoint_config(ckpt: dict[str, Any]) -> DictConfig:
     return OmegaConf.merge(schema, ckpt[CHECKPOINT_KEY]["config"])
 
 
-def load_policy(path: str | Path, device: str | torch.device = "cpu"):
-    """(policy in eval mode, config) from a Lightning checkpoint written by ``affordvla.fit``."""
+SAFETENSORS_FILE = "model.safetensors"
+META_FILE = "affordvla.json"
+
+
+def _policy_from(meta: dict[str, Any], state: dict[str, torch.Tensor], where: str, device):
     from affordvla.build import build_policy
     from affordvla.models.tokenizer import tokenizer_fingerprint
 
-    ckpt = read_checkpoint(path)
-    meta = ckpt[CHECKPOINT_KEY]
-    cfg = checkpoint_config(ckpt)
+    cfg = OmegaConf.merge(OmegaConf.structured(FitConfig), meta["config"])
     stats = {k: {s: v[s] for s in ("min", "max", "mean", "std")} for k, v in meta["norm_stats"].items()}
     policy = build_policy(cfg, stats)
     if tokenizer_fingerprint(policy.backbone.tokenizer) != meta["tokenizer_fingerprint"]:
-        raise ValueError(f"{path}: the tokenizer rebuilt here differs from the one the checkpoint was trained with")
-    state = {k[len("policy."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("policy.")}
+        raise ValueError(f"{where}: the tokenizer rebuilt here differs from the one the checkpoint was trained with")
     missing, unexpected = policy.load_state_dict(state, strict=False)
     if missing or unexpected:
-        raise KeyError(f"{path}: state dict mismatch; missing {missing[:5]}, unexpected {unexpected[:5]}")
+        raise KeyError(f"{where}: state dict mismatch; missing {missing[:5]}, unexpected {unexpected[:5]}")
     return policy.to(device).eval(), cfg
+
+
+def load_policy(path: str | Path, device: str | torch.device = "cpu"):
+    """(policy in eval mode, config) from a checkpoint written by ``affordvla.fit`` (a Lightning
+    file, a DeepSpeed folder) or a folder exported by :func:`export_policy` (safetensors)."""
+    path = Path(path)
+    if path.is_dir() and (path / SAFETENSORS_FILE).is_file():
+        from safetensors.torch import load_file
+
+        meta_path = path / META_FILE
+        if not meta_path.is_file():
+            raise FileNotFoundError(f"{path}: has {SAFETENSORS_FILE} but no {META_FILE} (config and normalisation stats)")
+        meta = json.loads(meta_path.read_text())
+        state = load_file(str(path / SAFETENSORS_FILE))
+        for alias, original in (meta.get("tied") or {}).items():  # tensors stored once, shared in the model
+            state[alias] = state[original]
+        return _policy_from(meta, state, str(path), device)
+    ckpt = read_checkpoint(path)
+    state = {k[len("policy."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("policy.")}
+    return _policy_from(ckpt[CHECKPOINT_KEY], state, str(path), device)
+
+
+def checkpoint_summary(path: str | Path) -> tuple[DictConfig, int]:
+    """(resolved training config, global step) of any checkpoint form ``load_policy`` takes,
+    without building the policy."""
+    path = Path(path)
+    if path.is_dir() and (path / SAFETENSORS_FILE).is_file():
+        meta = json.loads((path / META_FILE).read_text())
+        return OmegaConf.merge(OmegaConf.structured(FitConfig), meta["config"]), int(meta.get("global_step", 0))
+    ckpt = read_checkpoint(path)
+    return checkpoint_config(ckpt), int(ckpt.get("global_step", 0))
+
+
+def is_checkpoint(path: str | Path) -> bool:
+    """A checkpoint file, a DeepSpeed checkpoint folder or an exported policy folder."""
+    from affordvla.training.strategies import is_deepspeed_checkpoint
+
+    path = Path(path)
+    return path.is_file() or is_deepspeed_checkpoint(path) or (path / SAFETENSORS_FILE).is_file()
+
+
+def export_policy(checkpoint: str | Path, out: str | Path) -> Path:
+    """A policy folder for serving and sharing: ``model.safetensors`` (the policy's weights, no
+    pickle; tied tensors stored once) + ``affordvla.json`` (resolved config, normalisation stats,
+    tokenizer fingerprint, views, step). Written to a temporary folder, then renamed."""
+    import shutil
+
+    from safetensors.torch import save_file
+
+    ckpt = read_checkpoint(checkpoint)
+    state = {k[len("policy."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("policy.")}
+    if not state:
+        raise KeyError(f"{checkpoint}: no policy weights in the checkpoint")
+    unique: dict[str, torch.Tensor] = {}
+    tied: dict[str, str] = {}
+    seen: dict[tuple, str] = {}
+    for key, t in state.items():
+        ident = (t.untyped_storage().data_ptr(), t.storage_offset(), tuple(t.shape), tuple(t.stride()), t.dtype)
+        if ident in seen:
+            tied[key] = seen[ident]
+        else:
+            seen[ident] = key
+            unique[key] = t.contiguous()
+    meta = {**ckpt[CHECKPOINT_KEY], "global_step": int(ckpt.get("global_step", 0)), "tied": tied,
+            "exported_from": str(checkpoint)}
+    out = Path(out)
+    tmp = out.with_name(f".{out.name}.tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    save_file(unique, str(tmp / SAFETENSORS_FILE), metadata={"format": "affordvla-policy", "version": "1"})
+    (tmp / META_FILE).write_text(json.dumps(meta, indent=1, default=_json_default))
+    if out.exists():
+        shutil.rmtree(out)
+    tmp.rename(out)
+    return out
+
+
+def _json_default(obj):
+    if isinstance(obj, torch.Tensor):
+        return obj.tolist()
+    raise TypeError(f"cannot store {type(obj).__name__} in {META_FILE}")

@@ -238,10 +238,10 @@ class PolicyServer:
 def server_from_checkpoint(path: str | Path, host: str = "127.0.0.1", port: int = 0, device: str = "cpu",
                            num_steps: int | None = None, max_request_bytes: int = 16 * 1024 * 1024,
                            seed: int = 0) -> PolicyServer:
-    from affordvla.checkpoint import load_policy, read_checkpoint
+    from affordvla.checkpoint import checkpoint_summary, load_policy
 
     policy, cfg = load_policy(path, device=device)
-    step = read_checkpoint(path).get("global_step")
+    step = checkpoint_summary(path)[1]
     return PolicyServer(policy, cfg, checkpoint=str(path), host=host, port=port, num_steps=num_steps,
                         max_request_bytes=max_request_bytes, seed=seed, global_step=step)
 
