@@ -36,6 +36,24 @@ def _single_thread():
     torch.set_num_threads(old)
 
 
+DIST_ENV = ("MASTER_ADDR", "MASTER_PORT", "NODE_RANK", "LOCAL_RANK", "RANK", "WORLD_SIZE", "GROUP_RANK",
+            "LOCAL_WORLD_SIZE", "TORCHELASTIC_RUN_ID")
+
+
+@pytest.fixture(autouse=True)
+def _no_distributed_env_leaks():
+    """Lightning's cluster environments write MASTER_ADDR & co. into os.environ; a value leaked
+    from one test (e.g. a fake SLURM node name) would make every later multi-process test hang
+    connecting to it. Restore them after each test."""
+    before = {k: os.environ.get(k) for k in DIST_ENV}
+    yield
+    for k, v in before.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+
+
 @pytest.fixture
 def compose():
     from affordvla.fit import compose_config

@@ -154,6 +154,11 @@ def test_slurm_environment_is_lightnings_own(compose, tmp_path, monkeypatch):
 
     from affordvla.build import build_trainer
 
+    # Lightning's SLURMEnvironment writes MASTER_ADDR/PORT into os.environ: register them with
+    # monkeypatch so they are removed again (a leaked MASTER_ADDR=node7 hangs later DDP tests)
+    for k in ("MASTER_ADDR", "MASTER_PORT", "NODE_RANK", "LOCAL_RANK", "WORLD_SIZE", "RANK"):
+        monkeypatch.setenv(k, "")
+        monkeypatch.delenv(k)
     for k, v in dict(SLURM_NTASKS="1", SLURM_NTASKS_PER_NODE="1", SLURM_JOB_NAME="affordvla", SLURM_JOB_ID="42",
                      SLURM_NODELIST="node7", SLURM_PROCID="0", SLURM_LOCALID="0", SLURM_NODEID="0").items():
         monkeypatch.setenv(k, v)
@@ -161,3 +166,8 @@ def test_slurm_environment_is_lightnings_own(compose, tmp_path, monkeypatch):
     trainer = build_trainer(cfg, tmp_path, checkpointing=False)
     env = trainer.strategy.cluster_environment
     assert isinstance(env, SLURMEnvironment) and env.main_address == "node7" and env.global_rank() == 0
+
+
+def test_the_slurm_test_leaves_no_master_address_behind():
+    """Runs after the SLURM test (file order): the fake node name must not reach later subprocesses."""
+    assert os.environ.get("MASTER_ADDR") != "node7"
