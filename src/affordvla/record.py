@@ -229,8 +229,8 @@ def resolve(cfg: RecordConfig) -> ResolvedRecord:
     from affordvla.data.lerobot import DatasetFormatError
     from affordvla.data.lerobot.video import resolve_codec
 
-    if cfg.task not in task_names():
-        raise RecordError(f"unknown task {cfg.task!r}; valid tasks: {', '.join(task_names())}")
+    if cfg.task not in task_names(recordable=True):
+        raise RecordError(f"unknown task {cfg.task!r}; valid tasks: {', '.join(task_names(recordable=True))}")
     try:
         spec_obj = make_spec(cfg.task, _typed_spec(cfg.task, cfg.spec))
     except (ValueError, TypeError) as exc:

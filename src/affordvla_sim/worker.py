@@ -5,13 +5,21 @@
 The job file (written by ``affordvla.record`` / ``affordvla.evaluate``) is a JSON map:
     mode          "record" (scripted expert, frames + masks saved) or "eval" (policy server drives)
     task, spec    task name and spec fields (see affordvla_sim.tasks)
-    episodes      [{"id": int, "seed": int}, ...]; the seed draws the scene (the init-state id)
+    episodes      [{"id": int, "seed": int, ...}, ...]; the seed draws the scene (the init-state id);
+                  other keys go to ``task.reset(seed, **keys)`` (LIBERO: suite, task_id, init_state),
+                  except ``max_steps``, which overrides the protocol's for that episode
     out_dir       where episodes/<id>.json (+ .npz) go; an episode whose .json exists is skipped,
                   so a restarted worker resumes where a crashed one stopped
     record:       expert_noise (float: std of the noise added to the executed translation; the
                   clean expert action is what is recorded), steps_after_success (int)
     eval:         server (ws URL), protocol {max_steps, wait_steps, execute_steps, views: {policy
-                  view: sim camera}}, rollouts [ids whose frames and affordance are saved]
+                  view: sim camera}, rotate_180, image_size (resize the sent images to it; null: as
+                  rendered), gripper (none | binarize_01 | binarize_pm1, see map_gripper)}, rollouts
+                  [ids whose frames and affordance are saved]
+
+A task may define ``observe_next_step()``: the worker calls it before each step whose observation
+the policy will be sent (LIBERO renders its cameras only then), and ``episode_info()``: a map added
+to each episode's result.
 
 One JSON line per finished episode goes to stdout (the parent's progress bar); logs go to stderr.
 Every file is written to a temporary name and renamed, so a killed worker leaves no partial file.
@@ -91,15 +99,57 @@ def record_episode(task, name: str, seed: int, noise: float, steps_after_success
     return info, arrays
 
 
-def eval_episode(task, client, seed: int, protocol: dict, save: bool) -> tuple[dict, dict | None]:
+GRIPPER_MAPS = ("none", "binarize_01", "binarize_pm1")
+
+
+def map_gripper(action: np.ndarray, mode: str | None) -> np.ndarray:
+    """The last action dimension (gripper) as the env wants it.
+
+    ``none``: unchanged; ``binarize_01``: a [0, 1] command -> {-1, +1} (2x - 1, then its sign: -1
+    open, +1 closed; exactly 0.5 closes); ``binarize_pm1``: a [-1, 1] command -> its sign (0 closes)."""
+    if mode in (None, "none"):
+        return action
+    a = np.array(action, dtype=np.float64)
+    if mode == "binarize_01":
+        a[-1] = 1.0 if 2.0 * a[-1] - 1.0 >= 0.0 else -1.0
+    elif mode == "binarize_pm1":
+        a[-1] = 1.0 if a[-1] >= 0.0 else -1.0
+    else:
+        raise ValueError(f"protocol.gripper={mode!r}; options: {', '.join(GRIPPER_MAPS)}")
+    return a
+
+
+def _resize(img: np.ndarray, size: int | None) -> np.ndarray:
+    """Square ``size`` with PIL's antialiased bilinear filter (the training loader's resize:
+    bilinear, antialias, align_corners=False); unchanged when it already has that size."""
+    if not size or img.shape[0] == img.shape[1] == size:
+        return img
+    from PIL import Image
+
+    return np.asarray(Image.fromarray(img).resize((int(size), int(size)), Image.BILINEAR))
+
+
+def _observe(task) -> None:
+    hook = getattr(task, "observe_next_step", None)
+    if hook is not None:
+        hook()
+
+
+def eval_episode(task, client, seed: int, protocol: dict, save: bool,
+                 scene: dict | None = None) -> tuple[dict, dict | None]:
     views: dict[str, str] = protocol["views"]
     max_steps, wait = int(protocol["max_steps"]), int(protocol.get("wait_steps", 0))
     execute = protocol.get("execute_steps")
+    rotate, size, gripper = bool(protocol.get("rotate_180")), protocol.get("image_size"), protocol.get("gripper")
+    map_gripper(np.zeros(task.action_dim), gripper)  # an unknown mode fails before the episode
     t0 = time.perf_counter()
-    task.reset(seed)
+    task.reset(seed, **(scene or {}))
+    reset_s = time.perf_counter() - t0
     noop = np.zeros(task.action_dim)
     noop[-1] = -1.0
-    for _ in range(wait):
+    for i in range(wait):
+        if i == wait - 1:
+            _observe(task)
         task.step(noop)
     steps, calls = 0, 0
     infer_ms, server_ms, roundtrip_ms, sim_ms = [], [], [], []
@@ -107,8 +157,9 @@ def eval_episode(task, client, seed: int, protocol: dict, save: bool) -> tuple[d
     success = task.success()
     while steps < max_steps and not success:
         sim_imgs = task.render(tuple(views.values()))
-        if protocol.get("rotate_180"):
+        if rotate:
             sim_imgs = {k: np.ascontiguousarray(v[::-1, ::-1]) for k, v in sim_imgs.items()}
+        sim_imgs = {k: _resize(v, size) for k, v in sim_imgs.items()}
         obs = {"images": {pv: sim_imgs[sv] for pv, sv in views.items()}, "state": task.state(),
                "instruction": task.instruction}
         t1 = time.perf_counter()
@@ -131,18 +182,23 @@ def eval_episode(task, client, seed: int, protocol: dict, save: bool) -> tuple[d
                     chosen[np.asarray(a["selected"], dtype=np.int64)] = True
                     aff_probs[pv].append(probs)
                     aff_sel[pv].append(chosen)
-        for action in chunk[: execute or len(chunk)]:
+        todo = chunk[: execute or len(chunk)]
+        for j, action in enumerate(todo):
+            if j == len(todo) - 1:
+                _observe(task)  # the policy is queried on the state after this step
             t2 = time.perf_counter()
-            task.step(action)
+            task.step(map_gripper(action, gripper))
             sim_ms.append((time.perf_counter() - t2) * 1e3)
             steps += 1
             if save:
-                video.append(task.render((next(iter(views.values())),))[next(iter(views.values()))])
+                cam = next(iter(views.values()))
+                frame = task.render((cam,))[cam]
+                video.append(np.ascontiguousarray(frame[::-1, ::-1]) if rotate else frame)
             success = task.success()
             if success or steps >= max_steps:
                 break
     info = {"seed": seed, "instruction": task.instruction, "success": bool(success), "steps": steps,
-            "policy_calls": calls, "wall_s": time.perf_counter() - t0,
+            "policy_calls": calls, "wall_s": time.perf_counter() - t0, "reset_s": reset_s,
             "infer_ms_mean": float(np.mean(infer_ms)) if infer_ms else None,
             "server_ms_mean": float(np.mean(server_ms)) if server_ms else None,
             "roundtrip_ms_mean": float(np.mean(roundtrip_ms)) if roundtrip_ms else None,
@@ -183,12 +239,19 @@ def run_job(job: dict) -> int:
     try:
         for e in todo:
             ep_id, seed = int(e["id"]), int(e["seed"])
+            scene = {k: v for k, v in e.items() if k not in ("id", "seed", "max_steps")}
             js, npz = _episode_paths(out_dir, ep_id)
             if mode == "record":
                 info, arrays = record_episode(task, name, seed, float(job.get("expert_noise", 0.0)),
                                               int(job.get("steps_after_success", 3)))
             else:
-                info, arrays = eval_episode(task, client, seed, job["protocol"], ep_id in rollouts)
+                protocol = dict(job["protocol"])
+                if e.get("max_steps") is not None:
+                    protocol["max_steps"] = int(e["max_steps"])
+                info, arrays = eval_episode(task, client, seed, protocol, ep_id in rollouts, scene)
+                info["max_steps"] = int(protocol["max_steps"])
+            if hasattr(task, "episode_info"):
+                info.update(task.episode_info())
             info.update({"id": ep_id, "task": name, "worker_pid": os.getpid()})
             if arrays is not None:
                 write_npz(npz, arrays)

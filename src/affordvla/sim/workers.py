@@ -26,14 +26,39 @@ from affordvla.utils.io import atomic_write_text
 SIM_VENV_ENV = "AFFORDVLA_SIM_PYTHON"
 
 
-def sim_python() -> Path:
-    """The sim venv's interpreter: $AFFORDVLA_SIM_PYTHON, else <project root>/.venv-sim/bin/python."""
-    env = os.environ.get(SIM_VENV_ENV)
-    path = Path(env) if env else project_root() / ".venv-sim" / "bin" / "python"
+@dataclasses.dataclass(frozen=True)
+class SimVenv:
+    """A venv that sim workers run in: its folder under the project root, the variable that
+    overrides its interpreter, the command that creates it and what it holds."""
+
+    folder: str
+    env_var: str
+    setup: str
+    holds: str
+
+
+#: venv name (a sim config's ``venv``) -> where its interpreter is
+SIM_VENVS: dict[str, SimVenv] = {
+    "sim": SimVenv(".venv-sim", SIM_VENV_ENV, "make sim-venv", "robosuite and mujoco"),
+    "libero": SimVenv(".venv-libero", "AFFORDVLA_LIBERO_PYTHON", "bash tools/setup_libero_venv.sh",
+                      "LIBERO, robosuite 1.4 and its assets"),
+    "maniskill": SimVenv(".venv-maniskill", "AFFORDVLA_MANISKILL_PYTHON", "bash tools/setup_maniskill_venv.sh",
+                         "ManiSkill3, SAPIEN and the CPU torch"),
+}
+
+
+def sim_python(venv: str = "sim") -> Path:
+    """A sim venv's interpreter: ``$<env_var>``, else <project root>/<folder>/bin/python
+    (``sim``: $AFFORDVLA_SIM_PYTHON or .venv-sim; ``libero``: $AFFORDVLA_LIBERO_PYTHON or .venv-libero)."""
+    if venv not in SIM_VENVS:
+        raise ValueError(f"unknown sim venv {venv!r}; known: {', '.join(SIM_VENVS)}")
+    v = SIM_VENVS[venv]
+    env = os.environ.get(v.env_var)
+    path = Path(env) if env else project_root() / v.folder / "bin" / "python"
     if not path.exists():
         raise FileNotFoundError(
-            f"no sim interpreter at {path}: run `make sim-venv` (creates .venv-sim with robosuite and "
-            f"mujoco), or set {SIM_VENV_ENV} to a python that has them"
+            f"no interpreter for the {venv!r} sim venv at {path}: run `{v.setup}` (creates {v.folder} with {v.holds}), "
+            f"or set {v.env_var} to a python that has them"
         )
     return path
 

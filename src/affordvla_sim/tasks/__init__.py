@@ -4,15 +4,24 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from .libero import LiberoExpert, LiberoSpec, LiberoTask
+from .libero_plus import LiberoPlusExpert, LiberoPlusSpec, LiberoPlusTask
+from .maniskill import ManiSkillExpert, ManiSkillSpec, ManiSkillTask, SimplerBridgeSpec, SimplerBridgeTask
 from .pick_cube import PickCubeExpert, PickCubeSpec, PickCubeTask
 
 TASKS: dict[str, tuple[type, type, type]] = {
     "pick_cube": (PickCubeSpec, PickCubeTask, PickCubeExpert),
+    "libero": (LiberoSpec, LiberoTask, LiberoExpert),  # needs the LIBERO venv (tools/setup_libero_venv.sh)
+    "libero_plus": (LiberoPlusSpec, LiberoPlusTask, LiberoPlusExpert),  # LIBERO-Plus, in the LIBERO venv too
+    # ManiSkill3 (tools/setup_maniskill_venv.sh): the SimplerEnv WidowX/Bridge tasks (hub assets) and an asset-free one
+    "simpler_bridge": (SimplerBridgeSpec, SimplerBridgeTask, ManiSkillExpert),
+    "maniskill_pickcube": (ManiSkillSpec, ManiSkillTask, ManiSkillExpert),
 }
 
 
-def task_names() -> list[str]:
-    return sorted(TASKS)
+def task_names(recordable: bool = False) -> list[str]:
+    """Every task, or (``recordable``) those with a scripted expert, which ``affordvla.record`` needs."""
+    return sorted(n for n, (_, _, expert) in TASKS.items() if not recordable or getattr(expert, "scripted", True))
 
 
 def make_spec(name: str, overrides: dict[str, Any] | None = None):
