@@ -13,6 +13,24 @@ runs ``trials`` episodes per task (init states 0..trials-1 of the suite's fixed 
 the protocol of configs/sim/libero.yaml, and adds per-suite results (``per_suite``: success, 95%
 Wilson interval and per task) and ``suite_average`` (the mean of the suite success rates).
 
+LIBERO-Plus (``sim=libero_plus``, the same venv; configs/sim/libero_plus.yaml)::
+
+    python -m affordvla.evaluate checkpoint=PATH sim=libero_plus categories=[camera,robot,language,noise] tasks_per_category=N
+
+runs each selected task once with LIBERO's protocol of its suite and adds ``per_category`` and
+``libero_plus`` (per category: counts, or ``{"status": "assets missing", "fix": CMD}``), the
+shape :func:`affordvla.tables.libero_plus_table` takes; ``table.md`` is that table (LIBERO:
+:func:`affordvla.tables.libero_table`), and ``plan.classification`` says where the categories came
+from (a task_classification.json, or the built-in rules).
+
+Throughput, for every sim: ``shard=i/n`` runs episodes i, i+n, ... of the plan (n machines or a
+job array cover it exactly once; each shard's results.json records the shard, its episodes and
+their results); ``python -m affordvla.evaluate merge=[DIR,...] out=DIR`` (or ``merge='eval/x-shard*'``)
+combines them into what one run gives, and exits 2 when the shards disagree on the checkpoint,
+sim, protocol, spec or plan, or an episode is missing or duplicated. Each policy query is seeded
+from (seed, episode id, query index), so an episode's actions do not depend on the shard or
+worker that ran it.
+
 - ``results.json``: overall and per-task success with 95% Wilson intervals, lost episodes, worker
   failures, timing (sim steps/s, episodes/min, inference ms), the protocol and the config;
 - ``results.md``: the same as a markdown table (also printed);
@@ -71,8 +89,17 @@ class EvalConfig:
     #: suite sims (LIBERO): a suite, a list of suites, or all; tasks: task ids (null: every task)
     suite: Any = None
     tasks: Optional[List[int]] = None
+    #: LIBERO-Plus: categories (a list, a name, or all = the seven), how many tasks of each (null:
+    #: all), and upstream's task_classification.json (null: .cache/liberoplus/task_classification.json
+    #: when it exists, else the built-in name rules; affordvla_sim.tasks.libero_plus)
+    categories: Any = None
+    tasks_per_category: Optional[int] = None
+    classification: Optional[str] = None
     #: overrides protocol.max_steps and every protocol.max_steps_per_suite entry (smoke runs)
     max_steps: Optional[int] = None
+    #: "i/n" (0 <= i < n): run only episodes i, i+n, i+2n, ... of the plan; merge the n shards'
+    #: folders with ``python -m affordvla.evaluate merge=[DIR,...] out=DIR``
+    shard: Optional[str] = None
     #: episodes in all, or per task for suite sims
     trials: int = 20
     workers: int = 1
@@ -117,7 +144,13 @@ def compose_eval_config(argv: list[str]):
 
 
 def suite_plan(cfg) -> list[tuple[str, list[int], int]] | None:
-    """For a suite sim (LIBERO): [(suite, task ids, max_steps)]; None for the others."""
+    """For a suite sim (LIBERO): [(suite, task ids, max_steps)]; None for the others
+    (LIBERO-Plus: :func:`plus_plan`)."""
+    if cfg.task == "libero_plus":
+        return None
+    if cfg.categories is not None or cfg.tasks_per_category is not None or cfg.classification is not None:
+        raise EvalConfigError(f"categories=, tasks_per_category= and classification= are for sim=libero_plus; "
+                              f"task {cfg.task!r} has none")
     if cfg.task != "libero":
         if cfg.suite is not None or cfg.tasks is not None:
             raise EvalConfigError(f"suite= and tasks= are for suite sims (sim=libero); task {cfg.task!r} has none")
@@ -147,6 +180,81 @@ def suite_plan(cfg) -> list[tuple[str, list[int], int]] | None:
     return plan
 
 
+def _listify(value: Any) -> Any:
+    return OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
+
+
+def plus_plan(cfg) -> dict[str, Any] | None:
+    """LIBERO-Plus: {"suites", "categories", "max_steps": {suite: n}}; None for the other sims."""
+    if cfg.task != "libero_plus":
+        return None
+    from affordvla_sim.tasks.libero_plus import CATEGORIES, SUITES
+
+    if cfg.tasks is not None:
+        raise EvalConfigError("sim=libero_plus selects tasks by category: categories=[...] tasks_per_category=N "
+                              "(tasks= is for sim=libero)")
+    if cfg.trials != 1:
+        raise EvalConfigError(f"trials={cfg.trials}: LIBERO-Plus runs every task once (its protocol; layout tasks "
+                              "have a single init state)")
+    suite = _listify(cfg.suite) if cfg.suite is not None else "all"
+    names = [suite] if isinstance(suite, str) else list(suite)
+    suites = []
+    for n in names:
+        for s in (SUITES if n == "all" else (n,)):
+            if s not in SUITES:
+                raise EvalConfigError(f"unknown LIBERO-Plus suite {s!r}; suites: {', '.join(SUITES)} (or all)")
+            if s not in suites:
+                suites.append(s)
+    cats = _listify(cfg.categories) if cfg.categories is not None else "all"
+    names = [cats] if isinstance(cats, str) else list(cats)
+    categories = []
+    for n in names:
+        for c in (CATEGORIES if n == "all" else (n,)):
+            if c not in CATEGORIES:
+                raise EvalConfigError(f"unknown LIBERO-Plus category {c!r}; categories: {', '.join(CATEGORIES)} (or all)")
+            if c not in categories:
+                categories.append(c)
+    if cfg.tasks_per_category is not None and cfg.tasks_per_category < 1:
+        raise EvalConfigError(f"tasks_per_category={cfg.tasks_per_category}: need at least 1 (null: every task)")
+    per_suite = dict(cfg.protocol.max_steps_per_suite)
+    steps = {}
+    for s in suites:
+        if cfg.max_steps is None and s not in per_suite:
+            raise EvalConfigError(f"protocol.max_steps_per_suite has no entry for {s}; set it or max_steps=N")
+        steps[s] = int(cfg.max_steps if cfg.max_steps is not None else per_suite[s])
+    return {"suites": suites, "categories": categories, "max_steps": steps}
+
+
+def select_plus_tasks(catalogue: list[dict], plan: dict[str, Any], per_category: int | None) -> list[dict]:
+    """Per category (in ``plan`` order), its tasks of the chosen suites taken round-robin over the
+    suites (suite order, then task order 0 within each), the first ``per_category`` (None: all)."""
+    chosen = []
+    for cat in plan["categories"]:
+        by_suite = [[t for t in catalogue if t["suite"] == s and t["category"] == cat] for s in plan["suites"]]
+        order = [t for group in zip(*[g + [None] * (max(map(len, by_suite)) - len(g)) for g in by_suite])
+                 for t in group if t is not None]
+        chosen += order if per_category is None else order[:per_category]
+    return chosen
+
+
+def parse_shard(shard: str | None) -> tuple[int, int] | None:
+    if shard is None:
+        return None
+    try:
+        i, n = (int(x) for x in str(shard).split("/"))
+    except ValueError:
+        raise EvalConfigError(f"shard={shard!r}: expected i/n, e.g. shard=0/4 (shards 0..n-1)") from None
+    if n < 1 or not 0 <= i < n:
+        raise EvalConfigError(f"shard={shard!r}: need 0 <= i < n")
+    return i, n
+
+
+def plan_digest(episodes: list[dict]) -> str:
+    import hashlib
+
+    return hashlib.sha256(json.dumps(episodes, sort_keys=True).encode()).hexdigest()
+
+
 def validate(cfg, policy_cfg=None) -> None:
     from affordvla.sim.workers import SIM_VENVS
     from affordvla_sim.tasks import make_spec
@@ -171,6 +279,8 @@ def validate(cfg, policy_cfg=None) -> None:
     if bad:
         raise EvalConfigError(f"protocol.max_steps_per_suite: values must be >= 1, got {bad}")
     suite_plan(cfg)
+    plus_plan(cfg)
+    parse_shard(cfg.shard)
     try:
         spec = make_spec(cfg.task, OmegaConf.to_container(cfg.spec))
     except ValueError as exc:
@@ -247,7 +357,10 @@ def overlay_grid(arrays: dict[str, np.ndarray], views: list[str], max_frames: in
 
 
 def _task_key(r: dict) -> str:
-    """Per-task grouping: the instruction, or ``<suite>/<task id>`` for suite sims (LIBERO)."""
+    """Per-task grouping: the instruction, or ``<suite>/<task id>`` for suite sims (LIBERO;
+    LIBERO-Plus: ``<suite>/<task index, 4 digits>``)."""
+    if r.get("suite") and r.get("task_index") is not None:
+        return f"{r['suite']}/{int(r['task_index']):04d}"
     return f"{r['suite']}/{int(r['task_id']):02d}" if r.get("suite") else r["instruction"]
 
 
@@ -258,12 +371,23 @@ def _rate(entry: dict[str, Any]) -> dict[str, Any]:
 
 
 def summarise(results: dict[int, dict], requested: list[int]) -> dict[str, Any]:
-    done = [results[i] for i in requested if i in results]
+    """Counts over the finished episodes of ``requested``; an episode with a ``status`` (one the
+    task could not run, e.g. LIBERO-Plus assets missing) is neither counted nor lost: it is listed
+    under ``not_run``."""
+    finished = [results[i] for i in requested if i in results]
+    done = [r for r in finished if not r.get("status")]
+    not_run: dict[str, list[int]] = {}
+    for r in finished:
+        if r.get("status"):
+            not_run.setdefault(str(r["status"]), []).append(int(r["id"]))
     succ = sum(bool(r["success"]) for r in done)
     per_task: dict[str, dict[str, Any]] = {}
     for r in done:
         t = per_task.setdefault(_task_key(r), {"n": 0, "successes": 0})
-        if r.get("suite"):
+        if r.get("suite") and r.get("task_index") is not None:
+            t.update(suite=r["suite"], task_index=int(r["task_index"]), category=r.get("category"),
+                     instruction=r["instruction"], task_name=r.get("task_name"))
+        elif r.get("suite"):
             t.update(suite=r["suite"], task_id=int(r["task_id"]), instruction=r["instruction"],
                      task_name=r.get("task_name"))
         t["n"] += 1
@@ -286,6 +410,15 @@ def summarise(results: dict[int, dict], requested: list[int]) -> dict[str, Any]:
         e["episode_wall_s_mean"] = e.pop("wall_s") / e["n"]
         e["steps_mean"] = e.pop("steps") / e["n"]
         e["tasks"] = sorted(e["tasks"])
+    per_category: dict[str, dict[str, Any]] = {}
+    for r in done:
+        if r.get("category"):
+            e = per_category.setdefault(r["category"], {"n": 0, "successes": 0})
+            e["n"] += 1
+            e["successes"] += int(bool(r["success"]))
+    for e in per_category.values():
+        _rate(e)
+        e["episodes"] = e["n"]
     env_build = [r["env_build_s"] for r in done if r.get("env_build_s") is not None]
     env_reset = [r["env_reset_s"] for r in done if r.get("env_reset_s") is not None]
     steps = sum(r["steps"] for r in done)
@@ -298,6 +431,8 @@ def summarise(results: dict[int, dict], requested: list[int]) -> dict[str, Any]:
         "success_ci95": list(wilson_interval(succ, len(done))),
         "per_task": dict(sorted(per_task.items())),
         "lost_episodes": [i for i in requested if i not in results],
+        **({"not_run": not_run} if not_run else {}),
+        **({"per_category": per_category} if per_category else {}),
         "sim_steps": steps,
         "timing": {"sim_step_ms_mean": float(np.mean(sim_ms)) if sim_ms else None,
                    "infer_ms_mean": float(np.mean(infer)) if infer else None,
@@ -328,7 +463,70 @@ def markdown(summary: dict[str, Any], header: str) -> str:
         lines += ["", f"Suite average (mean of the suite success rates): {pct(summary['suite_average'])}"]
     if summary["lost_episodes"]:
         lines += ["", f"Lost (never finished, not counted): episodes {summary['lost_episodes']}"]
+    for status, ids in (summary.get("not_run") or {}).items():
+        lines += ["", f"Not run ({status}, not counted): {len(ids)} episodes"]
     return "\n".join(lines) + "\n"
+
+
+def plus_catalogue(python: Path, classification: str | None) -> dict[str, Any]:
+    """The LIBERO-Plus task list with categories, from the installed package (in the LIBERO venv)."""
+    import subprocess
+
+    from affordvla.config.store import project_root
+    from affordvla.sim.workers import sim_env
+    from affordvla_sim.tasks.libero_plus import resolve_classification
+
+    path = resolve_classification(classification, project_root())
+    code = ("import sys; from affordvla_sim.tasks.libero_plus import main; "
+            f"sys.exit(main(['catalogue'{', ' + repr(str(path)) if path else ''}]))")
+    proc = subprocess.run([str(python), "-c", code], env=sim_env(), capture_output=True, text=True, timeout=300)
+    if proc.returncode != 0:
+        raise EvalConfigError(f"LIBERO-Plus task list failed ({python}): {proc.stderr.strip()[-1500:]} "
+                              "(run `bash tools/setup_libero_venv.sh`)")
+    return json.loads(proc.stdout)
+
+
+_LIBERO_COLUMNS = {"libero_spatial": "spatial", "libero_object": "object", "libero_goal": "goal", "libero_10": "long"}
+
+
+def benchmark_entries(task: str, summary: dict[str, Any], episodes: list[dict], results: dict[int, dict]) -> dict[str, Any]:
+    """The entries affordvla.tables renders: ``libero`` {spatial, object, goal, long} from the
+    suites, ``libero_plus`` {category: counts, or {"status": "assets missing", "fix": ...}}."""
+    if task == "libero":
+        per_suite = summary.get("per_suite") or {}
+        return {"libero": {_LIBERO_COLUMNS[k]: v for k, v in per_suite.items() if k in _LIBERO_COLUMNS}}
+    if task != "libero_plus":
+        return {}
+    from affordvla_sim.tasks.libero_plus import ASSETS_FIX, ASSETS_FIX_LINK
+
+    cats: dict[str, list[int]] = {}
+    for e in episodes:
+        cats.setdefault(e["category"], []).append(int(e["id"]))
+    per_category = summary.get("per_category") or {}
+    entries: dict[str, Any] = {}
+    for cat, ids in cats.items():
+        missing = [i for i in ids if i in results and results[i].get("status") == "assets missing"]
+        if cat in per_category:
+            entries[cat] = dict(per_category[cat], **({"assets_missing_episodes": len(missing)} if missing else {}))
+        elif missing:
+            entries[cat] = {"status": "assets missing", "fix": ASSETS_FIX, "fix_offline": ASSETS_FIX_LINK, "tasks": len(missing),
+                            "missing_example": results[missing[0]].get("missing")}
+        else:
+            entries[cat] = {"status": "not run", "lost_episodes": len([i for i in ids if i not in results])}
+    return {"libero_plus": entries}
+
+
+def write_tables(out: Path, report: dict[str, Any]) -> None:
+    """``table.md`` beside results.json: our row under the paper's (LIBERO, LIBERO-Plus)."""
+    from affordvla.tables import libero_plus_table, libero_table
+
+    parts = []
+    if report.get("libero"):
+        parts.append(libero_table(report["libero"]))
+    if report.get("libero_plus"):
+        parts.append(libero_plus_table(report["libero_plus"]))
+    if parts:
+        atomic_write_text(out / "table.md", "\n".join(parts))
 
 
 def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
@@ -347,7 +545,16 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
         cfg.protocol.views = {v: v for v in policy_cfg.data.views}
     validate(cfg, policy_cfg)
     plan = suite_plan(cfg)
+    pplan = plus_plan(cfg)
+    shard = parse_shard(cfg.shard)
     name = cfg.sim if plan is None else f"{cfg.sim}-{'+'.join(s.replace('libero_', '') for s, _, _ in plan)}"
+    if pplan is not None:
+        from affordvla_sim.tasks.libero_plus import CATEGORIES
+
+        if pplan["categories"] != list(CATEGORIES):
+            name = f"{cfg.sim}-{'+'.join(pplan['categories'])}"
+    if shard is not None:
+        name = f"{name}-shard{shard[0]}of{shard[1]}"
     out = Path(cfg.out) if cfg.out else ckpt_path.parent.parent / "eval" / f"{name}-step{step}"
     if (out / "results.json").exists() and not cfg.overwrite:
         raise EvalConfigError(f"{out}/results.json exists; pass overwrite=true or another out=")
@@ -365,6 +572,14 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
     planner = getattr(TASKS[cfg.task][1], "plan_episodes", None)
     if plan is None and planner is not None:
         episodes = planner(spec, cfg.trials, int(cfg.seed), max_steps=cfg.max_steps)
+    elif pplan is not None:  # LIBERO-Plus: one episode per selected task, init state 0
+        catalogue = plus_catalogue(python, cfg.classification)
+        tasks = select_plus_tasks(catalogue["tasks"], pplan, cfg.tasks_per_category)
+        episodes = [{"suite": t["suite"], "task_index": t["task_index"], "task_name": t["task_name"],
+                     "category": t["category"], "init_state": 0, "seed": 0, "max_steps": pplan["max_steps"][t["suite"]],
+                     **({"difficulty": t["difficulty"]} if t.get("difficulty") is not None else {})} for t in tasks]
+        for n, e in enumerate(episodes):
+            e["id"] = n
     elif plan is None:
         episodes = [{"id": i, "seed": int(cfg.seed) + i} for i in range(cfg.trials)]
     else:  # suite, task, init state i (the suite's fixed init states; the seed is its index)
@@ -383,6 +598,18 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
         protocol["max_steps_used"] = {s: ms for s, _, ms in plan}
     elif planner is not None:
         protocol["max_steps_used"] = {str(ep.get("env_id", cfg.task)): int(ep["max_steps"]) for ep in episodes}
+    elif pplan is not None:
+        protocol["max_steps_used"] = pplan["max_steps"]
+    protocol["policy_noise"] = "seeded per request from (seed, episode id, query index)"
+    plan_info = {"episodes_total": len(episodes), "sha256": plan_digest(episodes)}
+    if pplan is not None:
+        plan_info.update(suites=pplan["suites"], categories=pplan["categories"],
+                         tasks_per_category=cfg.tasks_per_category, classification=catalogue["classification"])
+    all_episodes = episodes
+    if shard is not None:
+        episodes = episodes[shard[0]::shard[1]]
+        if not episodes:
+            raise EvalConfigError(f"shard={cfg.shard}: the plan has {len(all_episodes)} episodes, none for this shard")
     server = server_from_checkpoint(ckpt_path, device=cfg.device, num_steps=cfg.num_steps, seed=int(cfg.seed))
     t_policy = time.perf_counter()
     server.start()
@@ -402,8 +629,8 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
     pool = WorkerPool(out, workers=cfg.workers, episode_timeout_s=cfg.episode_timeout_s,
                       max_restarts=cfg.max_restarts, python=python)
     job = EpisodeJob(mode="eval", task=cfg.task, spec=spec, episodes=episodes,
-                     extra={"server": server.url, "protocol": protocol,
-                            "rollouts": list(range(min(cfg.videos, len(episodes))))})
+                     extra={"server": server.url, "protocol": protocol, "noise_seed": int(cfg.seed),
+                            "rollouts": [e["id"] for e in episodes[: max(cfg.videos, 0)]]})
     t_run = time.perf_counter()
     try:
         results = pool.run(job, on_episode=on_episode)
@@ -442,6 +669,11 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
         "checkpoint": str(ckpt_path.resolve()), "global_step": step, "sim": cfg.sim, "task": cfg.task,
         **summary,
         "worker_failures": [f.to_dict() for f in pool.failures],
+        **benchmark_entries(cfg.task, summary, episodes, results),
+        "plan": plan_info,
+        **({"shard": {"index": shard[0], "count": shard[1], "spec": cfg.shard, "episode_ids": [e["id"] for e in episodes],
+                      "episodes": episodes, "episode_results": {str(i): results[i] for i in sorted(results)}}}
+           if shard is not None else {}),
         "protocol": protocol, "spec": spec, "seeds": [e["seed"] for e in episodes],
         "workers": cfg.workers, "venv": cfg.venv, "python": str(python),
         "wall_s": total_s, "policy_load_s": t_policy - t_start, "episodes_wall_s": run_s,
@@ -452,6 +684,7 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
                    "pooling": policy_cfg.pooling.name},
     }
     atomic_write_text(out / "results.json", json.dumps(report, indent=1))
+    write_tables(out, report)
     md = markdown(summary, f"{name}: {ckpt_path.name} (step {step}), {summary['episodes']} episodes")
     md += (f"\n{cfg.workers} worker(s): {report['episodes_per_min']:.1f} episodes/min, "
            f"{report['sim_steps_per_s']:.1f} sim steps/s overall; policy "
@@ -463,8 +696,138 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
     return report
 
 
+# ---- merging shards ---------------------------------------------------------------------------
+class MergeError(ValueError):
+    pass
+
+
+#: what every shard of one evaluation must share (besides the plan)
+MERGE_KEYS = ("checkpoint", "global_step", "sim", "task", "venv", "protocol", "spec")
+
+
+def _shard_dirs(patterns: list[str]) -> list[Path]:
+    import glob
+
+    dirs: list[Path] = []
+    for pat in patterns:
+        hits = sorted(glob.glob(str(pat))) if any(ch in str(pat) for ch in "*?[") else [str(pat)]
+        if not hits:
+            raise MergeError(f"merge: {pat!r} matches nothing")
+        for h in hits:
+            p = Path(h)
+            if p.name == "results.json":
+                p = p.parent
+            if p not in dirs:
+                dirs.append(p)
+    return dirs
+
+
+def merge_results(patterns: list[str], out: str | Path, overwrite: bool = False) -> dict[str, Any]:
+    """Combine the results.json of the shards of one evaluation into one, as a single run gives it.
+
+    Refused (MergeError) when a folder has no shard results, the shards disagree on the checkpoint,
+    sim, protocol, spec or plan, or an episode of the plan is in no shard or in two."""
+    dirs = _shard_dirs(patterns)
+    if not dirs:
+        raise MergeError("merge: no shard folders given")
+    out = Path(out)
+    if (out / "results.json").exists() and not overwrite:
+        raise MergeError(f"{out}/results.json exists; pass overwrite=true or another out=")
+    reports = []
+    for d in dirs:
+        f = d / "results.json"
+        if not f.is_file():
+            raise MergeError(f"merge: {f} does not exist")
+        r = json.loads(f.read_text())
+        if "shard" not in r:
+            raise MergeError(f"merge: {f} is not a shard's result (run with shard=i/n)")
+        reports.append((d, r))
+    d0, ref = reports[0]
+    for d, r in reports[1:]:
+        for key in (*MERGE_KEYS, "plan"):
+            if json.dumps(r.get(key), sort_keys=True) != json.dumps(ref.get(key), sort_keys=True):
+                raise MergeError(f"merge: shards disagree on {key}: {d0} has {json.dumps(ref.get(key))[:300]}, "
+                                 f"{d} has {json.dumps(r.get(key))[:300]}")
+    total = int(ref["plan"]["episodes_total"])
+    owner: dict[int, Path] = {}
+    episodes: dict[int, dict] = {}
+    results: dict[int, dict] = {}
+    for d, r in reports:
+        sh = r["shard"]
+        for e in sh["episodes"]:
+            i = int(e["id"])
+            if i in owner:
+                raise MergeError(f"merge: episode {i} is in two shards: {owner[i]} and {d} (shard {sh['spec']})")
+            owner[i] = d
+            episodes[i] = e
+        results.update({int(k): v for k, v in sh["episode_results"].items()})
+    missing = [i for i in range(total) if i not in owner]
+    if missing or len(owner) != total:
+        counts = sorted({r["shard"]["count"] for _, r in reports})
+        have = sorted(r["shard"]["spec"] for _, r in reports)
+        hint = ""
+        if len(counts) == 1:
+            n = counts[0]
+            want = [f"{i}/{n}" for i in range(n) if f"{i}/{n}" not in have]
+            hint = f"; missing shards: {', '.join(want)}" if want else ""
+        raise MergeError(f"merge: {len(missing)} of the plan's {total} episodes are in no shard "
+                         f"(e.g. ids {missing[:10]}); shards given: {', '.join(have)}{hint}")
+    ordered = [episodes[i] for i in range(total)]
+    if plan_digest(ordered) != ref["plan"]["sha256"]:
+        raise MergeError("merge: the shards' episodes do not make up the plan they name (sha256 differs)")
+    summary = summarise(results, list(range(total)))
+    report = {k: v for k, v in ref.items() if k not in ("shard", "media", "worker_failures", "out")}
+    for key in ("per_suite", "suite_average", "per_category", "not_run", "libero", "libero_plus"):
+        report.pop(key, None)
+    report.update(summary)
+    report.update(benchmark_entries(ref["task"], summary, ordered, results))
+    report["seeds"] = [e["seed"] for e in ordered]
+    report["worker_failures"] = [dict(f, shard=r["shard"]["spec"]) for _, r in reports for f in r.get("worker_failures", [])]
+    report["merged_from"] = [{"dir": str(d.resolve()), "shard": r["shard"]["spec"], "episodes": len(r["shard"]["episodes"]),
+                              "wall_s": r.get("wall_s"), "episodes_wall_s": r.get("episodes_wall_s"), "workers": r.get("workers")}
+                             for d, r in reports]
+    report["media"] = {k: [str(Path(d.resolve()) / m) for d, r in reports for m in (r.get("media") or {}).get(k, [])]
+                       for k in ("videos", "overlays")}
+    walls = [r.get("episodes_wall_s") or 0.0 for _, r in reports]
+    report["episodes_wall_s"] = max(walls)
+    report["wall_s"] = max(r.get("wall_s") or 0.0 for _, r in reports)
+    report["episodes_per_min"] = 60.0 * summary["episodes"] / max(walls) if max(walls) > 0 else None
+    report["sim_steps_per_s"] = summary["sim_steps"] / max(walls) if max(walls) > 0 else None
+    report["workers"] = sum(int(r.get("workers") or 0) for _, r in reports)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "results.json", json.dumps(report, indent=1))
+    write_tables(out, report)
+    md = markdown(summary, f"{ref['sim']}: {Path(ref['checkpoint']).name} (step {ref['global_step']}), "
+                           f"{summary['episodes']} episodes, merged from {len(reports)} shards")
+    atomic_write_text(out / "results.md", md)
+    report["out"] = str(out)
+    return report
+
+
+def merge_main(argv: list[str]) -> int:
+    """``merge=[DIR,...]`` (or a glob) ``out=DIR`` [``overwrite=true``]."""
+    try:
+        cli = OmegaConf.from_dotlist(argv)
+        unknown = sorted(set(cli.keys()) - {"merge", "out", "overwrite"})
+        if unknown:
+            raise MergeError(f"merge takes merge=[DIR,...] out=DIR overwrite=BOOL; unknown keys {unknown}")
+        if not cli.get("out"):
+            raise MergeError("merge needs out=DIR")
+        pats = _listify(cli.merge)
+        pats = [pats] if isinstance(pats, str) else [str(p) for p in pats]
+        report = merge_results(pats, cli.out, bool(cli.get("overwrite", False)))
+    except (MergeError, OmegaConfBaseException) as exc:
+        print(f"affordvla.evaluate: {exc}", file=sys.stderr)
+        return 2
+    print((Path(report["out"]) / "results.md").read_text())
+    print(f"[affordvla] merged {len(report['merged_from'])} shards into {report['out']}/results.json")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if any(a.startswith("merge=") for a in argv):
+        return merge_main(argv)
     try:
         cfg = compose_eval_config(argv)
         validate(cfg)

@@ -127,10 +127,14 @@ class PolicyServer:
 
     def infer(self, msg: dict) -> dict[str, Any]:
         obs = self._observation(msg)
+        noise_seed = msg.get("noise_seed")
+        if noise_seed is not None and (isinstance(noise_seed, bool) or not isinstance(noise_seed, int) or noise_seed < 0):
+            raise RequestError(f"noise_seed must be a non-negative integer, got {noise_seed!r}")
         with self.lock:
             t0 = time.perf_counter()
+            gen = self.generator if noise_seed is None else torch.Generator(device=self.device).manual_seed(noise_seed)
             with torch.inference_mode():
-                out = self.policy.predict_action(obs, num_steps=self.num_steps, generator=self.generator)
+                out = self.policy.predict_action(obs, num_steps=self.num_steps, generator=gen)
             infer_ms = (time.perf_counter() - t0) * 1e3
         actions = out["actions"][0].float().cpu().numpy().astype(np.float32)
         reply: dict[str, Any] = {"type": "action", "id": msg.get("id"), "actions": actions,

@@ -45,14 +45,19 @@ class PolicyClient:
             raise PolicyError(str(reply.get("code")), str(reply.get("error")))
         return reply
 
-    def infer(self, observation: dict[str, Any], return_affordance: bool = False) -> dict[str, Any]:
+    def infer(self, observation: dict[str, Any], return_affordance: bool = False,
+              noise_seed: int | None = None) -> dict[str, Any]:
         """``observation``: images {view: uint8[H, W, 3]}, state float[S], instruction str.
+        ``noise_seed``: seeds the policy's sampling noise for this request only (reproducible actions
+        whatever else the server is serving); None: the server's shared generator.
         Returns the action reply: ``actions`` float32[T, A] in env units, ``timing``, maybe ``affordance``."""
         obs = dict(observation)
         obs["images"] = {k: np.asarray(v, dtype=np.uint8) for k, v in obs["images"].items()}
         obs["state"] = np.asarray(obs["state"], dtype=np.float32)
-        return self._request({"type": "infer", "id": next(self._ids), "observation": obs,
-                              "return_affordance": bool(return_affordance)})
+        msg = {"type": "infer", "id": next(self._ids), "observation": obs, "return_affordance": bool(return_affordance)}
+        if noise_seed is not None:
+            msg["noise_seed"] = int(noise_seed)
+        return self._request(msg)
 
     def ping(self) -> bool:
         return self._request({"type": "ping", "id": next(self._ids)}).get("type") == "pong"

@@ -15,7 +15,12 @@ The job file (written by ``affordvla.record`` / ``affordvla.evaluate``) is a JSO
     eval:         server (ws URL), protocol {max_steps, wait_steps, execute_steps, views: {policy
                   view: sim camera}, rotate_180, image_size (resize the sent images to it; null: as
                   rendered), gripper (none | binarize_01 | binarize_pm1, see map_gripper)}, rollouts
-                  [ids whose frames and affordance are saved]
+                  [ids whose frames and affordance are saved], noise_seed (int: each policy query
+                  carries a seed from it, the episode id and the query index; null: none)
+
+An episode the task cannot run raises an exception with an ``episode_status`` (LIBERO-Plus:
+``"assets missing"``): its result is written with that ``status``, ``success: null`` and the
+exception's ``episode_info()``, and the worker goes on with the next episode.
 
 A task may define ``observe_next_step()``: the worker calls it before each step whose observation
 the policy will be sent (LIBERO renders its cameras only then), and ``episode_info()``: a map added
@@ -135,8 +140,18 @@ def _observe(task) -> None:
         hook()
 
 
+def _noise_seed(job: dict, ep_id: int) -> int | None:
+    """The policy-noise seed of an episode: from the job's ``noise_seed`` and the episode id, so an
+    episode's actions do not depend on which worker, shard or order ran it (None: the server's own
+    generator, shared by every request)."""
+    base = job.get("noise_seed")
+    if base is None:
+        return None
+    return (int(base) * 1_000_003 + int(ep_id) * 7_919) % (2**62)
+
+
 def eval_episode(task, client, seed: int, protocol: dict, save: bool,
-                 scene: dict | None = None) -> tuple[dict, dict | None]:
+                 scene: dict | None = None, noise_seed: int | None = None) -> tuple[dict, dict | None]:
     views: dict[str, str] = protocol["views"]
     max_steps, wait = int(protocol["max_steps"]), int(protocol.get("wait_steps", 0))
     execute = protocol.get("execute_steps")
@@ -163,7 +178,8 @@ def eval_episode(task, client, seed: int, protocol: dict, save: bool,
         obs = {"images": {pv: sim_imgs[sv] for pv, sv in views.items()}, "state": task.state(),
                "instruction": task.instruction}
         t1 = time.perf_counter()
-        reply = client.infer(obs, return_affordance=save)
+        kw = {} if noise_seed is None else {"noise_seed": (noise_seed + calls) % (2**62)}
+        reply = client.infer(obs, return_affordance=save, **kw)
         roundtrip_ms.append((time.perf_counter() - t1) * 1e3)
         infer_ms.append(float(reply["timing"]["infer_ms"]))
         server_ms.append(float(reply["timing"]["server_ms"]))
@@ -248,9 +264,17 @@ def run_job(job: dict) -> int:
                 protocol = dict(job["protocol"])
                 if e.get("max_steps") is not None:
                     protocol["max_steps"] = int(e["max_steps"])
-                info, arrays = eval_episode(task, client, seed, protocol, ep_id in rollouts, scene)
+                try:
+                    info, arrays = eval_episode(task, client, seed, protocol, ep_id in rollouts, scene,
+                                                noise_seed=_noise_seed(job, ep_id))
+                except Exception as exc:  # an episode the task cannot run (LIBERO-Plus: assets missing)
+                    if not getattr(exc, "episode_status", None):
+                        raise
+                    print(f"worker {os.getpid()}: episode {ep_id}: {exc}", file=sys.stderr, flush=True)
+                    info, arrays = {"seed": seed, "success": None, "steps": 0, "status": exc.episode_status,
+                                    "error": str(exc), **scene, **exc.episode_info()}, None
                 info["max_steps"] = int(protocol["max_steps"])
-            if hasattr(task, "episode_info"):
+            if hasattr(task, "episode_info") and not info.get("status"):
                 info.update(task.episode_info())
             info.update({"id": ep_id, "task": name, "worker_pid": os.getpid()})
             if arrays is not None:
