@@ -8,7 +8,7 @@ export TRANSFORMERS_OFFLINE := 1
 export WANDB_MODE ?= offline
 export TOKENIZERS_PARALLELISM := false
 
-.PHONY: setup setup-benchmarks sim-venv libero-venv maniskill-venv test test-all demo demo-ablations ablate-tiny bench bench-loader lerobot-venv clean
+.PHONY: setup setup-benchmarks sim-venv libero-venv maniskill-venv libero-plus-assets test test-all demo demo-ablations ablate-tiny bench bench-loader lerobot-venv clean
 
 setup: $(STAMP) sim-venv
 
@@ -26,6 +26,11 @@ libero-venv:
 
 maniskill-venv:
 	bash tools/setup_maniskill_venv.sh
+
+# LIBERO-Plus' extra scene assets (light, background, layout categories): a hub download, run it on
+# a machine with network access (offline: .venv-libero/bin/liberoplus-download-assets --link DIR)
+libero-plus-assets: libero-venv
+	.venv-libero/bin/liberoplus-download-assets --force
 
 $(STAMP): pyproject.toml requirements/lock.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)

@@ -186,3 +186,13 @@ def test_one_real_episode_per_suite(tiny_checkpoint, tmp_path, capsys):
     assert eps["libero_object"]["instruction"] == "pick up the alphabet soup and place it in the basket"
     with av.open(str(out / r["media"]["videos"][0])) as c:
         assert sum(1 for _ in c.decode(video=0)) == 16
+    # the paper's LIBERO table with our row, beside results.json and from the tables CLI (LaTeX too)
+    md = (out / "table.md").read_text()
+    assert "Afford-VLA (paper)" in md and "97.8" in md and "Ours (this repo)" in md
+    tex = (out / "table.tex").read_text()
+    assert r"\toprule" in tex and r"\bottomrule" in tex and "97.8" in tex
+    from affordvla.tables import main as tables_main
+
+    assert tables_main([f"results=[{out}]", "format=latex", f"out={tmp_path / 't.tex'}"]) == 0
+    assert (tmp_path / "t.tex").read_text().count(r"\begin{tabular}") >= 1
+    assert tables_main([f"results=[{out},{out}]"]) == 2  # the same suites twice: refused

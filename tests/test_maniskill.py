@@ -228,3 +228,20 @@ def test_worker_runs_a_pickcube_episode_against_the_policy_server(tiny_checkpoin
     assert aff == {"aff_probs.primary", "aff_probs.wrist"}
     print(f"\nmaniskill_pickcube episode: {r['steps']} steps in {r['wall_s']:.1f}s "
           f"(worker process {wall:.1f}s incl. ManiSkill import and env build)")
+
+
+def test_simpler_results_render_the_papers_simplerenv_table():
+    """The SimplerEnv columns come from the episodes' ManiSkill env ids (render check on counts;
+    the Bridge episodes themselves need the hub assets)."""
+    from affordvla.evaluate import benchmark_entries
+    from affordvla.tables import simpler_table
+
+    envs = ["PutSpoonOnTableClothInScene-v1", "PutCarrotOnPlateInScene-v1", "StackGreenCubeOnYellowCubeBakedTexInScene-v1"]
+    episodes = [{"id": i, "env_id": envs[i % 3]} for i in range(6)]
+    results = {i: {"id": i, "success": i in (0, 1)} for i in range(6)}
+    entries = benchmark_entries("simpler_bridge", {}, episodes, results)["simpler"]
+    assert {k: (v["successes"], v["n"]) for k, v in entries.items()} == {"put_spoon": (1, 2), "put_carrot": (1, 2),
+                                                                         "stack_block": (0, 2)}
+    ours = [line for line in simpler_table(entries).splitlines() if line.startswith("| **Ours")][0]
+    assert ours.count("50.0 [9.5, 90.5] (n=2)") == 2 and "0.0 [0.0, 65.8] (n=2)" in ours
+    assert "not evaluated" in ours and "mean of 3/4" in ours  # put_eggplant has no result: marked, not invented

@@ -486,6 +486,8 @@ def plus_catalogue(python: Path, classification: str | None) -> dict[str, Any]:
     return json.loads(proc.stdout)
 
 
+_SIMPLER_COLUMNS = {"PutSpoonOnTableClothInScene-v1": "put_spoon", "PutCarrotOnPlateInScene-v1": "put_carrot",
+                    "StackGreenCubeOnYellowCubeBakedTexInScene-v1": "stack_block", "PutEggplantInBasketScene-v1": "put_eggplant"}
 _LIBERO_COLUMNS = {"libero_spatial": "spatial", "libero_object": "object", "libero_goal": "goal", "libero_10": "long"}
 
 
@@ -495,6 +497,17 @@ def benchmark_entries(task: str, summary: dict[str, Any], episodes: list[dict], 
     if task == "libero":
         per_suite = summary.get("per_suite") or {}
         return {"libero": {_LIBERO_COLUMNS[k]: v for k, v in per_suite.items() if k in _LIBERO_COLUMNS}}
+    if task == "simpler_bridge":  # the paper's four SimplerEnv columns, by ManiSkill env id
+        per_env: dict[str, dict[str, Any]] = {}
+        for e in episodes:
+            col = _SIMPLER_COLUMNS.get(str(e.get("env_id")))
+            r = results.get(int(e["id"]))
+            if col is None or r is None or r.get("status"):
+                continue
+            t = per_env.setdefault(col, {"n": 0, "successes": 0})
+            t["n"] += 1
+            t["successes"] += int(bool(r["success"]))
+        return {"simpler": {k: _rate(v) for k, v in per_env.items()}}
     if task != "libero_plus":
         return {}
     from affordvla_sim.tasks.libero_plus import ASSETS_FIX, ASSETS_FIX_LINK
@@ -517,16 +530,20 @@ def benchmark_entries(task: str, summary: dict[str, Any], episodes: list[dict], 
 
 
 def write_tables(out: Path, report: dict[str, Any]) -> None:
-    """``table.md`` beside results.json: our row under the paper's (LIBERO, LIBERO-Plus)."""
-    from affordvla.tables import libero_plus_table, libero_table
+    """``table.md`` and ``table.tex`` beside results.json: our row under the paper's (LIBERO,
+    SimplerEnv, LIBERO-Plus)."""
+    from affordvla.tables import libero_plus_table, libero_table, simpler_table
 
-    parts = []
-    if report.get("libero"):
-        parts.append(libero_table(report["libero"]))
-    if report.get("libero_plus"):
-        parts.append(libero_plus_table(report["libero_plus"]))
-    if parts:
-        atomic_write_text(out / "table.md", "\n".join(parts))
+    for fmt, name in (("markdown", "table.md"), ("latex", "table.tex")):
+        parts = []
+        if report.get("libero"):
+            parts.append(libero_table(report["libero"], fmt=fmt))
+        if report.get("simpler"):
+            parts.append(simpler_table(report["simpler"], fmt=fmt))
+        if report.get("libero_plus"):
+            parts.append(libero_plus_table(report["libero_plus"], fmt=fmt))
+        if parts:
+            atomic_write_text(out / name, "\n".join(parts))
 
 
 def evaluate(cfg, progress: bool = True) -> dict[str, Any]:

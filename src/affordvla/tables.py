@@ -23,6 +23,7 @@ say so when entries are missing.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 import re
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping, Sequence
@@ -698,3 +699,69 @@ def ablation_table(table: str | AblationTable, results: Mapping[str, Sequence[Se
     foot = " ".join(notes) + "".join(f" {label}: {_short(p)}." for label, p in problems)
     lines += [r"\par\smallskip{\footnotesize " + tex_escape(foot) + "}", r"\end{table}"]
     return "\n".join(lines) + "\n"
+
+
+# ============================================================================ CLI
+def _entries_from_results(path: str | Path) -> dict[str, Any]:
+    """The benchmark entries of one ``results.json`` (or its folder): what ``affordvla.evaluate``
+    stored under ``libero`` / ``simpler`` / ``libero_plus``."""
+    import json
+
+    p = Path(path)
+    if p.is_dir():
+        p = p / "results.json"
+    if not p.is_file():
+        raise FileNotFoundError(f"{path}: no results.json (a folder written by affordvla.evaluate, or the file)")
+    data = json.loads(p.read_text())
+    found = {k: data[k] for k in ("libero", "simpler", "libero_plus") if data.get(k)}
+    if not found:
+        raise ValueError(f"{p}: no LIBERO, SimplerEnv or LIBERO-Plus entries (sim={data.get('sim')!r}); "
+                         "these tables come from sim=libero, sim=simpler_bridge and sim=libero_plus evaluations")
+    return found
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m affordvla.tables results=[eval/libero,eval/bridge,eval/plus] [format=markdown|latex] [out=FILE]``:
+    the paper's benchmark tables with our rows, from evaluation results (suites/tasks/categories
+    from several result files are combined; one entry given twice is an error)."""
+    import sys
+
+    args = dict(a.partition("=")[::2] for a in (sys.argv[1:] if argv is None else argv))
+    unknown = set(args) - {"results", "format", "out"}
+    if unknown or "results" not in args:
+        print(f"affordvla.tables: usage: results=[DIR_OR_JSON,...] [format={'|'.join(FORMATS)}] [out=FILE]"
+              + (f"; unknown: {sorted(unknown)}" if unknown else ""), file=sys.stderr)
+        return 2
+    fmt = args.get("format", "markdown")
+    if fmt not in FORMATS:
+        print(f"affordvla.tables: format={fmt!r}; valid: {', '.join(FORMATS)}", file=sys.stderr)
+        return 2
+    paths = [x.strip() for x in args["results"].strip("[]").split(",") if x.strip()]
+    combined: dict[str, dict[str, Any]] = {}
+    try:
+        for path in paths:
+            for bench, entries in _entries_from_results(path).items():
+                into = combined.setdefault(bench, {})
+                twice = set(into) & set(entries)
+                if twice:
+                    raise ValueError(f"{path}: {bench} entries {sorted(twice)} also come from an earlier results file")
+                into.update(entries)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"affordvla.tables: {exc}", file=sys.stderr)
+        return 2
+    parts = []
+    if "libero" in combined or "simpler" in combined:
+        parts.append(benchmark_table(combined.get("libero"), combined.get("simpler"), fmt=fmt))
+    if "libero_plus" in combined:
+        parts.append(libero_plus_table(combined["libero_plus"], fmt=fmt))
+    text = "\n".join(parts)
+    if "out" in args:
+        from affordvla.utils.io import atomic_write_text
+
+        atomic_write_text(Path(args["out"]), text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
