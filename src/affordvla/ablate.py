@@ -41,7 +41,6 @@ import math
 import os
 import shlex
 import shutil
-import signal
 import subprocess
 import sys
 import threading
@@ -55,6 +54,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from affordvla.tables import ABLATIONS, SeedResult, ablation_table
 from affordvla.utils.io import atomic_write_text
+from affordvla.utils.proc import kill_process_group
 
 LAUNCH = ("missing", "never", "all")
 EVALUATE = ("missing", "never", "all")
@@ -318,22 +318,6 @@ def check_configs(settings: Settings, jobs: Sequence[Job]) -> None:
 
 
 # ============================================================================ subprocesses
-def _kill_group(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
-    try:
-        os.killpg(proc.pid, signal.SIGTERM)
-    except (ProcessLookupError, PermissionError):
-        pass
-    try:
-        proc.wait(timeout=grace_s)
-    except subprocess.TimeoutExpired:
-        pass
-    try:
-        os.killpg(proc.pid, signal.SIGKILL)
-    except (ProcessLookupError, PermissionError):
-        pass
-    proc.wait()
-
-
 def _run_logged(cmd: Sequence[str], log_path: Path, timeout_s: float | None, echo: bool) -> tuple[int, bool, float]:
     """Run ``cmd`` in its own process group, output to ``log_path`` (and the console with ``echo``).
     Returns (returncode, timed_out, wall seconds); the whole group is killed on timeout or Ctrl-C."""
@@ -350,7 +334,7 @@ def _run_logged(cmd: Sequence[str], log_path: Path, timeout_s: float | None, ech
 
         def on_timeout() -> None:
             timed_out.set()
-            _kill_group(proc)
+            kill_process_group(proc, 5.0)
 
         timer = threading.Timer(timeout_s, on_timeout) if timeout_s else None
         if timer:
@@ -366,7 +350,7 @@ def _run_logged(cmd: Sequence[str], log_path: Path, timeout_s: float | None, ech
                     sys.stdout.flush()
             rc = proc.wait()
         except BaseException:
-            _kill_group(proc)
+            kill_process_group(proc, 5.0)
             raise
         finally:
             if timer:

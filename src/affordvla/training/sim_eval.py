@@ -56,6 +56,8 @@ from typing import Any, Iterable, Sequence
 
 import lightning as L
 
+from affordvla.utils.proc import kill_process_group
+
 log = logging.getLogger("affordvla.sim_eval")
 
 #: evaluator arguments the callback sets itself (``overrides`` may not repeat them)
@@ -107,23 +109,6 @@ sys.exit(rc if rc >= 0 else 128 - rc)
 def guarded_argv(command: Sequence[str], parent_pid: int, grace_s: float) -> list[str]:
     """argv that runs ``command`` under the guard, watching ``parent_pid``."""
     return [sys.executable, "-I", "-S", "-c", _GUARD, str(parent_pid), str(grace_s), *command]
-
-
-def kill_process_group(proc: subprocess.Popen, grace_s: float) -> None:
-    """SIGTERM the process group led by ``proc``, SIGKILL what is left after ``grace_s``, reap ``proc``."""
-    try:
-        os.killpg(proc.pid, signal.SIGTERM)
-    except (ProcessLookupError, PermissionError):
-        pass
-    try:
-        proc.wait(timeout=grace_s)
-    except subprocess.TimeoutExpired:
-        pass
-    try:  # members that ignored SIGTERM, or outlived the leader
-        os.killpg(proc.pid, signal.SIGKILL)
-    except (ProcessLookupError, PermissionError):
-        pass
-    proc.wait()
 
 
 # Every live evaluation, so that leaving the interpreter (however it happens) kills them.
