@@ -8,7 +8,7 @@ export TRANSFORMERS_OFFLINE := 1
 export WANDB_MODE ?= offline
 export TOKENIZERS_PARALLELISM := false
 
-.PHONY: setup setup-benchmarks sim-venv libero-venv maniskill-venv libero-plus-assets test test-all demo demo-ablations ablate-tiny bench bench-loader lerobot-venv clean
+.PHONY: setup setup-benchmarks sim-venv libero-venv maniskill-venv libero-plus-assets test test-all demo demo-ablations ablate-tiny reproduce-cpu bench bench-train bench-loader lerobot-venv clean
 
 setup: $(STAMP) sim-venv
 
@@ -59,8 +59,23 @@ demo-ablations: setup
 ablate-tiny: setup
 	$(PY) -m affordvla.ablate table=pooling preset=tiny
 
+# the CPU reproduction: the integration table's rows that run here (+ dense soft pooling) at the demo's
+# settings, 2 training seeds x 50 sim episodes per row (~2 h on 2 cores; rerunning continues where it
+# stopped); the table and results.json are copied to benchmarks/results/reproduce_cpu/
+REPRO_SEEDS ?= [0,1]
+reproduce-cpu: setup
+	$(PY) -m affordvla.ablate table=integration_cpu preset=cpu seeds=$(REPRO_SEEDS) runs_dir=runs/ablate; \
+	  rc=$$?; mkdir -p benchmarks/results/reproduce_cpu; \
+	  cp runs/ablate/integration_cpu/table.md runs/ablate/integration_cpu/table.tex runs/ablate/integration_cpu/results.json \
+	    benchmarks/results/reproduce_cpu/ && echo "table: benchmarks/results/reproduce_cpu/table.md"; exit $$rc
+
 bench: setup
 	$(PY) benchmarks/bench_step_latency.py
+
+# quickstart training samples/s before/after the data cache and the fused vision encoder, and a
+# per-part profile of one step (needs the demo's dataset: make demo records it)
+bench-train: setup
+	$(PY) benchmarks/bench_train_throughput.py
 
 # LeRobot itself, in a side venv (it cannot share .venv): interop tests and the loader benchmark
 lerobot-venv:

@@ -32,11 +32,17 @@ pooling:
   # extension (paper: 0): the selection's centroid on the patch grid goes into W_aff with the
   # pooled feature; the tiny from-scratch model reads 'where to act' from it (README: extensions)
   position_frequencies: 4
+  position_weights: mask
 data:
   batch_size: 32   # 1.7x the samples/s of 16 on 2 cores
+  cache: memory
+optim:
+  lr_vlm: 6.0e-4
+  lr_action_head: 2.0e-3
+  lr_rest: 2.0e-3
 trainer:
-  max_steps: 1400
-  val_check_interval: 700
+  max_steps: 2000
+  val_check_interval: 1000
   enable_progress_bar: true
   num_sanity_val_steps: 0
 callbacks:
@@ -44,11 +50,11 @@ callbacks:
     enabled: true
     every_n_steps: 1000000   # only the final checkpoint (at_end)
     at_end: true
-    trials: 20
+    trials: 50
     workers: 2
     timeout_s: 900
 report:
   enabled: true
   targets:
-    success_rate: 0.5
-    mask_iou: 0.5
+    success_rate: 0.6
+    mask_iou: 0.6

@@ -33,9 +33,10 @@ def test_ablation_numbers_match_the_spec():
         "pooling": [91.3, 96.0, 97.4],
         "training_strategy": [94.4, 96.4, 97.4],
         "integration": [95.4, 95.9, 96.5, 91.3, 97.4],
+        "integration_cpu": [95.4, 95.9, 91.3, 96.0, 97.4],
         "main_ablation": [95.4, 96.5, 95.9, 97.4],
     }
-    assert [t.rows[-1].ours for t in T.ABLATIONS.values()] == [True] * 4
+    assert [t.rows[-1].ours for t in T.ABLATIONS.values()] == [True] * 5
 
 
 def test_benchmark_numbers_match_the_spec():
@@ -178,7 +179,7 @@ def test_render_only_ablation_markers_and_pooling():
 @pytest.mark.parametrize(
     "args, needles",
     [
-        (["table=poolin"], ["table='poolin'", "pooling, training_strategy, integration, main_ablation"]),
+        (["table=poolin"], ["table='poolin'", "pooling, training_strategy, integration, integration_cpu, main_ablation"]),
         (["table=pooling", "bogus=1"], ["bogus", "valid keys: table, preset, seeds, launch"]),
         (["table=pooling", "launch=sometimes"], ["launch='sometimes'", "missing, never, all"]),
         (["table=pooling", "evaluate=maybe"], ["evaluate='maybe'", "missing, never, all"]),
@@ -450,3 +451,26 @@ def test_paper_preset_agrees_with_the_libero_experiment(compose):
         assert a == b, f"{key}: experiment {a!r} != paper preset {b!r}"
     assert [s.root for s in exp.data.sources] == [s.root for s in row.data.sources]
     assert row.schedule.stages[0].steps == 4000 and row.schedule.stages[0].warmup_steps == 400
+
+
+def test_cpu_preset_is_the_demo(compose):
+    """configs/ablate/cpu.yaml (make reproduce-cpu) repeats experiments/quickstart.yaml as overrides:
+    its top-k ST row is the demo's model, data, schedule, steps and evaluation; every row composes."""
+    from affordvla.ablate import load_preset, preset_overrides
+    from affordvla.config.validate import validate
+
+    demo = compose("experiment=quickstart", scale=False)
+    preset = load_preset("cpu")
+    row = compose("experiment=ablation_integration_e_internal_st",
+                  *preset_overrides(preset, "ablation_integration_e_internal_st"), scale=False)
+    for key in ("backbone", "affordance_head", "action_head", "optim", "pooling", "affordance", "data", "record",
+                "trainer.max_steps", "trainer.val_check_interval", "trainer.precision", "seed"):
+        a, b = OmegaConf.select(demo, key), OmegaConf.select(row, key)
+        if key == "record":
+            a, b = {**a, "out": None}, {**b, "out": None}  # the demo records into its default path, the preset names it
+        assert a == b, f"{key}: demo {a!r} != cpu preset {b!r}"
+    assert OmegaConf.to_container(demo.schedule.stages) == OmegaConf.to_container(row.schedule.stages)
+    assert preset.trials == demo.callbacks.sim_eval.trials == 50 and preset.sim == demo.callbacks.sim_eval.sim
+    assert [r.experiment for r in T.ABLATIONS["integration_cpu"].rows][-1] == "ablation_integration_e_internal_st"
+    for r in T.ABLATIONS["integration_cpu"].rows:
+        validate(compose(f"experiment={r.experiment}", *preset_overrides(preset, r.experiment), scale=False))

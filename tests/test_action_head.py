@@ -303,3 +303,59 @@ def test_defaults_construct_and_run_small_batch():
     assert v.shape == (1, H, D)
     assert isinstance(head.blocks[0].cross_attention, bool)
     assert [blk.cross_attention for blk in head.blocks] == [True, False]
+
+
+def test_groot_block_is_the_default_and_matches_its_definition():
+    """GR00T's block: LN(x)(1+scale)+shift before attention (no gates), plain LN before the MLP,
+    ungated residuals; the block's output is recomputed here from its parts."""
+    from affordvla.models.action_head import _GrootBlock
+
+    head = make_head()
+    assert head.block == "groot" and all(isinstance(b, _GrootBlock) for b in head.blocks)
+    blk = head.blocks[0]
+    assert blk.adaln[1].out_features == 2 * 32 and not hasattr(blk, "gate")
+    torch.manual_seed(0)
+    x, temb, ctx = torch.randn(2, 5, 32), torch.randn(2, 32), torch.randn(2, 3, 32)
+    mask = torch.tensor([[True, True, False], [True, True, True]])
+    scale, shift = blk.adaln(temb)[:, None].chunk(2, -1)
+    ln = torch.nn.functional.layer_norm
+    h = ln(x, (32,), eps=1e-5) * (1 + scale) + shift
+    x1 = x + blk.attn(h, ctx, mask)
+    want = x1 + blk.mlp(ln(x1, (32,), eps=1e-5))
+    torch.testing.assert_close(blk(x, temb, ctx, mask), want)
+    # the time embedding reaches the output from the first step (nothing is zero-initialised)
+    cond, cond_mask, state, actions = make_batch()
+    v0 = head.velocity(actions, torch.zeros(B), cond, cond_mask, state)
+    v1 = head.velocity(actions, torch.ones(B) * 0.9, cond, cond_mask, state)
+    assert not torch.allclose(v0, v1)
+
+
+def test_adaln_zero_block_starts_as_identity_and_both_forms_train():
+    from affordvla.models.action_head import _DiTBlock
+
+    zero = make_head(block="adaln_zero")
+    assert all(isinstance(b, _DiTBlock) for b in zero.blocks)
+    x = torch.randn(2, 5, 32)
+    assert torch.equal(zero.blocks[1](x, torch.randn(2, 32), x, torch.ones(2, 5, dtype=torch.bool)), x)
+    cond, cond_mask, state, actions = make_batch()
+    for block in ("groot", "adaln_zero"):
+        torch.manual_seed(0)
+        head = make_head(block=block)
+        opt = torch.optim.AdamW(head.parameters(), lr=3e-3)
+        losses = []
+        for _ in range(60):
+            opt.zero_grad()
+            loss = head(cond, cond_mask, state, actions, generator=gen(len(losses) % 4))
+            loss.backward()
+            opt.step()
+            losses.append(float(loss))
+        assert sum(losses[-10:]) < 0.5 * sum(losses[:10]), (block, losses[:3], losses[-3:])
+    with pytest.raises(ValueError, match="valid"):
+        make_head(block="gated")
+
+
+def test_old_checkpoint_configs_rebuild_the_adaln_zero_block():
+    from affordvla.checkpoint import stored_config
+
+    assert stored_config({"action_head": {"hidden_dim": 64}}).action_head.block == "adaln_zero"
+    assert stored_config({"action_head": {"block": "groot"}}).action_head.block == "groot"

@@ -537,3 +537,21 @@ def test_pre_merger_hook_captures_the_same_features_as_the_model_output(tiny_bac
     gh, gw = bb.vision.grid
     from_hook = merge_window_to_raster(captured[0].reshape(1, 2, gh * gw, -1), (gh, gw), bb.vision.merge_size)
     torch.testing.assert_close(from_hook, ref.patch_features, rtol=0, atol=0)
+
+
+def test_rope_positions_per_distinct_row_equal_transformers_per_sample():
+    """The backbone computes M-RoPE positions once per distinct row and gathers them back: equal to
+    transformers' get_rope_index over the whole batch (repeated, distinct and padded rows)."""
+    cfg = compose_config(BB_OVERRIDES)
+    bb = build_backbone(cfg, num_aff_queries=4)
+    texts = [SHORT, OTHER, SHORT, LONG, OTHER, SHORT]
+    ids, mask = bb.build_input_ids(texts, torch.device("cpu"))
+    grid = torch.tensor([[1, *bb.vision.grid]] * (len(texts) * bb.num_views))
+    types = (ids == bb.ids[IMAGE_PAD]).int()
+    kw = dict(image_grid_thw=grid, attention_mask=mask)
+    if bb._rope_takes_token_types:
+        kw["mm_token_type_ids"] = types
+    want, _ = bb.model.model.get_rope_index(ids, **kw)
+    got = bb._rope_positions(ids, mask, types, grid, bb.num_views)
+    assert torch.equal(got, want)
+    assert bb._tokenize(SHORT) == bb.tokenizer(SHORT, add_special_tokens=False).input_ids

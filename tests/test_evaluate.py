@@ -35,6 +35,36 @@ def test_summary_counts_only_finished_episodes():
     assert "| **all** | **2** | **3** | **66.7%**" in md and "episodes [2]" in md
 
 
+def test_pick_cube_outcome_classes():
+    from affordvla_sim.tasks.pick_cube import OUTCOMES, outcome
+
+    lifts = {"red": 0.0, "green": 0.0, "blue": 0.0}
+    assert outcome(True, True, {**lifts, "red": 9.0}, "red") == "success"
+    assert outcome(False, True, {**lifts, "green": 3.0}, "red") == "wrong_cube"
+    assert outcome(False, False, lifts, "red") == "never_closed"
+    assert outcome(False, True, {**lifts, "red": 0.4}, "red") == "missed_grasp"
+    assert outcome(False, True, {**lifts, "red": 2.5}, "red") == "lifted_too_low"
+    assert set(OUTCOMES) == {"success", "wrong_cube", "never_closed", "missed_grasp", "lifted_too_low"}
+
+
+def test_summary_reports_failure_outcomes_and_grasp_offsets():
+    results = {0: {"success": True, "instruction": "pick up the red cube", "steps": 20, "outcome": "success",
+                   "grasp_xy_err_cm": 0.5, "nearest_cube_at_close": "red"},
+               1: {"success": False, "instruction": "pick up the red cube", "steps": 60, "outcome": "missed_grasp",
+                   "grasp_xy_err_cm": 2.0, "nearest_cube_at_close": "red"},
+               2: {"success": False, "instruction": "pick up the blue cube", "steps": 60, "outcome": "missed_grasp",
+                   "grasp_xy_err_cm": 3.0, "nearest_cube_at_close": "green"},
+               3: {"success": False, "instruction": "pick up the blue cube", "steps": 60, "outcome": "never_closed",
+                   "grasp_xy_err_cm": None, "nearest_cube_at_close": None}}
+    oc = summarise(results, [0, 1, 2, 3])["outcomes"]
+    assert oc["counts"] == {"missed_grasp": 2, "success": 1, "never_closed": 1}
+    assert oc["grasp_xy_err_cm_median"] == {"missed_grasp": 2.5, "success": 0.5}
+    assert oc["closed_nearest_to_another_cube"] == 1
+    md = markdown(summarise(results, [0, 1, 2, 3]), "t")
+    assert "| missed_grasp | 2 | 2.50 |" in md and "| never_closed | 1 | n/a |" in md
+    assert "outcomes" not in summarise({0: {"success": True, "instruction": "a", "steps": 3}}, [0])
+
+
 @pytest.mark.parametrize("args, needle", [
     (["checkpoint=x", "trails=3"], "trails"),
     (["checkpoint=x", "sim=pick_cubes"], "unknown sim='pick_cubes'"),

@@ -309,3 +309,72 @@ def test_empty_episodes_are_refused_when_written_and_reported_when_read(tmp_path
     pq.write_table(t, f)
     with pytest.raises(DatasetFormatError, match="episode 1: .* says length 0"):
         LeRobotReader(root)
+
+
+def _all_items(ds):
+    return [ds[i] for i in range(len(ds))]
+
+
+def _assert_items_equal(a: list[dict], b: list[dict]) -> None:
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        assert x.keys() == y.keys()
+        for k in x:
+            if isinstance(x[k], torch.Tensor):
+                assert x[k].dtype == y[k].dtype and torch.equal(x[k], y[k]), (k, int(x["index"]))
+            else:
+                assert x[k] == y[k], k
+
+
+@pytest.mark.parametrize("image_size", ["64", "null"])
+def test_memory_cache_serves_exactly_the_decoded_items(compose, dataset, image_size, caplog):
+    """data.cache=memory: every item of both splits (frames, masks, validity, chunks) equals the
+    uncached path's, with a frame excluded by skip_bad_frames still excluded."""
+    base = [*lerobot_overrides(dataset), f"data.image_size={image_size}"]
+    plain = build_datamodule(compose(*base).data, compose(*base).action_head)
+    cached_cfg = compose(*base, "data.cache=memory")
+    cached = build_datamodule(cached_cfg.data, cached_cfg.action_head)
+    with caplog.at_level(logging.INFO, logger="affordvla.data"):
+        (ptr, pva), (ctr, cva) = plain._datasets(), cached._datasets()
+    assert "data.cache=memory" in caplog.text and cached.cache_info["frames"] == sum(LENGTHS)
+    assert all(ds.cached for ds in ctr + cva) and not any(ds.cached for ds in ptr + pva)
+    for p, c in zip(ptr + pva, ctr + cva):
+        _assert_items_equal(_all_items(p), _all_items(c))
+    # the loader's batches are the same too (same sampler order)
+    for bp, bc in zip(plain.train_dataloader(), cached.train_dataloader()):
+        assert torch.equal(bp["images"], bc["images"]) and torch.equal(bp["masks"], bc["masks"])
+
+
+def test_memory_cache_over_budget_decodes_per_sample(compose, dataset, caplog):
+    cfg = compose(*lerobot_overrides(dataset), "data.cache=memory", "data.cache_max_gb=0.000001")
+    dm = build_datamodule(cfg.data, cfg.action_head)
+    with caplog.at_level(logging.WARNING, logger="affordvla.data"):
+        train, _ = dm._datasets()
+    assert "data.cache_max_gb" in caplog.text and not train[0].cached
+    assert train[0][0]["images"].shape == (2, 3, 64, 64)
+
+
+def test_memory_cache_keeps_skipped_frames_out(compose, tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root = write_dataset(tmp_path / "nan")
+    f = sorted((root / "data").rglob("*.parquet"))[0]
+    table = pq.read_table(f)
+    states = np.stack(table.column("observation.state").to_numpy(zero_copy_only=False)).astype(np.float32)
+    states[6, 2] = np.nan
+    col = pa.array(list(states), type=table.schema.field("observation.state").type)
+    pq.write_table(table.set_column(table.schema.get_field_index("observation.state"), "observation.state", col), f)
+    over = [*lerobot_overrides(root), "data.skip_bad_frames=true", "data.val_fraction=0"]
+    plain = build_datamodule(compose(*over).data, compose(*over).action_head)
+    cached = build_datamodule(compose(*over, "data.cache=memory").data, compose(*over).action_head)
+    plain.validate()
+    cached.validate()
+    p, c = plain._datasets()[0][0], cached._datasets()[0][0]
+    assert len(c) == sum(LENGTHS) - 1 and 6 not in c.rows.tolist()
+    _assert_items_equal(_all_items(p), _all_items(c))
+
+
+def test_cache_option_is_checked(compose, dataset):
+    with pytest.raises(ConfigError, match="data.cache"):
+        validate(compose(*lerobot_overrides(dataset), "data.cache=disk"))

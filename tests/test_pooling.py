@@ -268,3 +268,38 @@ def test_position_features_encode_where_the_selection_lies() -> None:
     torch.testing.assert_close(r0[0], r0[1])  # without them, position is invisible here
     with pytest.raises(ValueError, match="needs the patch grid"):
         AffordanceEmbedder(pooling=build_pooling("hard"), vis_dim=4, llm_dim=6, position_frequencies=2)
+
+
+def test_mask_weighted_position_features_place_the_target_inside_a_patch() -> None:
+    """position_weights=mask: the centroid averages the soft mask (sigmoid(G), or the given coverage),
+    so two targets inside the same top-1 patch still get different position features, and an
+    all-zero mask keeps the selection's centroid."""
+    from affordvla.models.pooling import AffordanceEmbedder, build_pooling
+
+    torch.manual_seed(0)
+    kw = dict(vis_dim=4, llm_dim=6, grid=(1, 3), position_frequencies=2)
+    soft = AffordanceEmbedder(pooling=build_pooling("topk_st", k=1), position_weights="mask", **kw)
+    hard = AffordanceEmbedder(pooling=build_pooling("topk_st", k=1), **kw)
+    hard.load_state_dict(soft.state_dict())
+    feats = torch.ones(2, 3, 4)
+    # both pick patch 1 (top-1), but the second target spills more onto patch 2
+    logits = torch.tensor([[-9.0, 4.0, -9.0], [-9.0, 4.0, 0.0]])
+    rs, _ = soft.from_logits(feats, logits)
+    rh, _ = hard.from_logits(feats, logits)
+    torch.testing.assert_close(rh[0], rh[1])
+    assert not torch.allclose(rs[0], rs[1])
+    p = torch.sigmoid(logits[1])
+    col = (p / p.sum()) @ torch.tensor([-2 / 3, 0.0, 2 / 3])
+    ang = torch.stack([torch.zeros(()), col])[:, None] * torch.tensor([1.0, 2.0]) * torch.pi
+    want = soft.w_aff(torch.cat([torch.ones(4), torch.cat([ang.sin(), ang.cos()], -1).flatten()]))
+    torch.testing.assert_close(rs[1], want)
+    # a given coverage mask (GT pooling): its own weighted centroid; all-zero: the fallback's
+    mask = torch.tensor([[0.0, 0.75, 0.25], [0.0, 0.0, 0.0]])
+    rm, out = soft.from_mask(feats, mask)
+    col = torch.tensor([0.75, 0.25]) @ torch.tensor([0.0, 2 / 3])
+    ang = torch.stack([torch.zeros(()), col])[:, None] * torch.tensor([1.0, 2.0]) * torch.pi
+    torch.testing.assert_close(rm[0], soft.w_aff(torch.cat([torch.ones(4), torch.cat([ang.sin(), ang.cos()], -1).flatten()])))
+    assert out.empty.tolist() == [False, True]
+    torch.testing.assert_close(rm[1], hard.from_mask(feats, mask)[0][1])
+    with pytest.raises(ValueError, match="position_weights"):
+        AffordanceEmbedder(pooling=build_pooling("hard"), position_weights="centre", **kw)

@@ -16,8 +16,8 @@ def test_quickstart_config_is_the_full_model_on_the_builtin_task(compose):
     assert cfg.affordance.source == "internal" and cfg.pooling.name == "topk_st"
     assert [s.pool_with for s in cfg.schedule.stages] == ["gt", "predicted"]
     assert cfg.record.enabled and cfg.record.task == "pick_cube" and cfg.data.name == "lerobot"
-    assert cfg.callbacks.sim_eval.enabled and cfg.callbacks.sim_eval.at_end and cfg.callbacks.sim_eval.trials >= 20
-    assert cfg.report.enabled and cfg.report.targets == {"success_rate": 0.5, "mask_iou": 0.5}
+    assert cfg.callbacks.sim_eval.enabled and cfg.callbacks.sim_eval.at_end and cfg.callbacks.sim_eval.trials == 50
+    assert cfg.report.enabled and cfg.report.targets == {"success_rate": 0.6, "mask_iou": 0.6}
     from affordvla.config.validate import validate
 
     for args in (["experiment=quickstart", "pooling=hard"], ["experiment=quickstart", "pooling=soft"],

@@ -56,15 +56,29 @@ def test_expert_succeeds_on_pick_cube():
                 task.step(expert.act())
                 if task.success():
                     break
-            res.append({"seed": seed, "success": task.success(), "steps": step + 1, "instruction": task.instruction})
+            res.append({"seed": seed, "success": task.success(), "steps": step + 1, "instruction": task.instruction,
+                        **task.episode_info()})
+        task.reset(200)  # an episode where the gripper closes beside the target and lifts nothing
+        for _ in range(5):
+            task.step(np.array([0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0]))
+        for _ in range(3):
+            task.step(np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]))
+        res.append({"seed": 200, "success": task.success(), "steps": 8, "instruction": task.instruction,
+                    **task.episode_info()})
         task.close()
         print(json.dumps(res))
     """)
     assert all(isinstance(r["success"], bool) for r in out)  # a Python bool: results are JSON
     ok = [r for r in out if r["success"]]
+    missed = out.pop()
     assert len(ok) >= 9, f"expert succeeded on {len(ok)}/10 seeds: {out}"
     assert all(r["instruction"].startswith("pick up the ") for r in out)
     assert max(r["steps"] for r in ok) < 60
+    # the failure analysis' episode info: the expert closes on the target, centred to within 1 cm
+    for r in ok:
+        assert r["outcome"] == "success" and r["grasp_xy_err_cm"] < 1.0 and r["nearest_cube_at_close"] in r["instruction"]
+        assert r["max_lift_cm"][r["nearest_cube_at_close"]] >= 5.0
+    assert missed["outcome"] == "missed_grasp" and missed["close_step"] == 5 and missed["grasp_xy_err_cm"] > 3.0
 
 
 def test_masks_cover_the_target_cube_only():

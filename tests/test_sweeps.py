@@ -39,7 +39,7 @@ command: ["${env}", "${interpreter}", -m, "${program}", "${args_no_hyphens}"]
 
 
 def test_table_names_are_the_four_sweep_files():
-    assert TABLES == ["pooling", "training_strategy", "integration", "main_ablation"]
+    assert TABLES == ["pooling", "training_strategy", "integration", "integration_cpu", "main_ablation"]
     assert sorted(p.name for p in (ROOT / "ablations").glob("*.sweep.yaml")) == sorted(p.name for p in SWEEP_FILES.values())
 
 

@@ -37,6 +37,10 @@ def build_backbone(cfg: DictConfig, num_aff_queries: int) -> Qwen3VLBackbone:
         from transformers import Qwen3VLForConditionalGeneration
 
         model = Qwen3VLForConditionalGeneration(qcfg).to(dtype)
+    if bb.fused_vision:
+        from affordvla.models.fused_vision import fuse_vision_encoder
+
+        fuse_vision_encoder(model.model.visual)
     if bb.gradient_checkpointing:
         model.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
     backbone = Qwen3VLBackbone(model, tok, vision_spec(cfg), num_views=len(cfg.data.views), num_aff_queries=num_aff_queries)
@@ -72,7 +76,8 @@ def build_policy(cfg: DictConfig, stats: dict[str, Any]) -> AffordVLAPolicy:
         kwargs = {"hard": dict(threshold=p.threshold), "soft": dict(normalization=p.normalization, tau=p.tau), "topk_st": dict(k=p.k, tau=p.tau)}
         embedder = AffordanceEmbedder(pooling=build_pooling(p.name, **kwargs.get(p.name, {})), vis_dim=backbone.vis_dim,
                                       llm_dim=backbone.llm_dim, grid=backbone.vision.grid,
-                                      position_frequencies=p.position_frequencies)
+                                      position_frequencies=p.position_frequencies,
+                                      position_weights=p.position_weights)
     ah = cfg.action_head
     action_head = FlowMatchingActionHead(
         cond_dim=backbone.llm_dim,
@@ -91,6 +96,7 @@ def build_policy(cfg: DictConfig, stats: dict[str, Any]) -> AffordVLAPolicy:
         noise_s=ah.noise_s,
         num_timestep_buckets=ah.num_timestep_buckets,
         dropout=ah.dropout,
+        block=ah.block,
     )
     normalizer = Normalizer.from_stats(stats, cfg.data.normalization)
     if normalizer.action.dim != ah.action_dim or normalizer.state.dim != ah.state_dim:

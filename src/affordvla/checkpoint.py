@@ -42,10 +42,20 @@ def consolidated_path(folder: Path) -> Path:
     return out
 
 
+def stored_config(config: dict[str, Any]) -> DictConfig:
+    """A checkpoint's stored resolved config, re-typed against today's schema. Keys that changed
+    what a default builds are filled with what the checkpoint was trained with: a config written
+    before ``action_head.block`` existed trained the AdaLN-Zero block."""
+    config = dict(config)
+    ah = config.get("action_head")
+    if isinstance(ah, dict) and "block" not in ah:
+        config["action_head"] = {**ah, "block": "adaln_zero"}
+    return OmegaConf.merge(OmegaConf.structured(FitConfig), config)
+
+
 def checkpoint_config(ckpt: dict[str, Any]) -> DictConfig:
     """The resolved training config stored in the checkpoint, re-typed against the schema."""
-    schema = OmegaConf.structured(FitConfig)
-    return OmegaConf.merge(schema, ckpt[CHECKPOINT_KEY]["config"])
+    return stored_config(ckpt[CHECKPOINT_KEY]["config"])
 
 
 SAFETENSORS_FILE = "model.safetensors"
@@ -56,7 +66,7 @@ def _policy_from(meta: dict[str, Any], state: dict[str, torch.Tensor], where: st
     from affordvla.build import build_policy
     from affordvla.models.tokenizer import tokenizer_fingerprint
 
-    cfg = OmegaConf.merge(OmegaConf.structured(FitConfig), meta["config"])
+    cfg = stored_config(meta["config"])
     stats = {k: {s: v[s] for s in ("min", "max", "mean", "std")} for k, v in meta["norm_stats"].items()}
     policy = build_policy(cfg, stats)
     if tokenizer_fingerprint(policy.backbone.tokenizer) != meta["tokenizer_fingerprint"]:
@@ -93,7 +103,7 @@ def checkpoint_summary(path: str | Path) -> tuple[DictConfig, int]:
     path = Path(path)
     if path.is_dir() and (path / SAFETENSORS_FILE).is_file():
         meta = json.loads((path / META_FILE).read_text())
-        return OmegaConf.merge(OmegaConf.structured(FitConfig), meta["config"]), int(meta.get("global_step", 0))
+        return stored_config(meta["config"]), int(meta.get("global_step", 0))
     ckpt = read_checkpoint(path)
     return checkpoint_config(ckpt), int(ckpt.get("global_step", 0))
 

@@ -419,6 +419,7 @@ def summarise(results: dict[int, dict], requested: list[int]) -> dict[str, Any]:
     for e in per_category.values():
         _rate(e)
         e["episodes"] = e["n"]
+    outcomes = _outcomes(done)
     env_build = [r["env_build_s"] for r in done if r.get("env_build_s") is not None]
     env_reset = [r["env_reset_s"] for r in done if r.get("env_reset_s") is not None]
     steps = sum(r["steps"] for r in done)
@@ -433,6 +434,7 @@ def summarise(results: dict[int, dict], requested: list[int]) -> dict[str, Any]:
         "lost_episodes": [i for i in requested if i not in results],
         **({"not_run": not_run} if not_run else {}),
         **({"per_category": per_category} if per_category else {}),
+        **({"outcomes": outcomes} if outcomes else {}),
         "sim_steps": steps,
         "timing": {"sim_step_ms_mean": float(np.mean(sim_ms)) if sim_ms else None,
                    "infer_ms_mean": float(np.mean(infer)) if infer else None,
@@ -442,6 +444,28 @@ def summarise(results: dict[int, dict], requested: list[int]) -> dict[str, Any]:
         **({"per_suite": dict(sorted(per_suite.items())),
             "suite_average": float(np.mean([e["success_rate"] for e in per_suite.values()]))} if per_suite else {}),
     }
+
+
+def _outcomes(done: list[dict]) -> dict[str, Any]:
+    """Failure analysis, for tasks whose episodes report an ``outcome`` (pick_cube): episodes per
+    outcome class, and the gripper's xy offset from the target when it first closed, per class."""
+    have = [r for r in done if r.get("outcome")]
+    if not have:
+        return {}
+    counts: dict[str, int] = {}
+    for r in have:
+        counts[r["outcome"]] = counts.get(r["outcome"], 0) + 1
+    out: dict[str, Any] = {"counts": dict(sorted(counts.items(), key=lambda kv: -kv[1]))}
+    errs: dict[str, list[float]] = {}
+    for r in have:
+        if r.get("grasp_xy_err_cm") is not None:
+            errs.setdefault(r["outcome"], []).append(float(r["grasp_xy_err_cm"]))
+    if errs:
+        out["grasp_xy_err_cm_median"] = {k: round(float(np.median(v)), 2) for k, v in sorted(errs.items())}
+    wrong = [r for r in have if r.get("nearest_cube_at_close") and r.get("instruction")]
+    if wrong:
+        out["closed_nearest_to_another_cube"] = sum(r["nearest_cube_at_close"] not in r["instruction"] for r in wrong)
+    return out
 
 
 def markdown(summary: dict[str, Any], header: str) -> str:
@@ -465,6 +489,14 @@ def markdown(summary: dict[str, Any], header: str) -> str:
         lines += ["", f"Lost (never finished, not counted): episodes {summary['lost_episodes']}"]
     for status, ids in (summary.get("not_run") or {}).items():
         lines += ["", f"Not run ({status}, not counted): {len(ids)} episodes"]
+    oc = summary.get("outcomes")
+    if oc:
+        errs = oc.get("grasp_xy_err_cm_median", {})
+        lines += ["", "| outcome | episodes | gripper xy offset from the target at first close (median cm) |",
+                  "|---|---:|---:|"]
+        for name, n in oc["counts"].items():
+            e = errs.get(name)
+            lines.append(f"| {name} | {n} | {'n/a' if e is None else f'{e:.2f}'} |")
     return "\n".join(lines) + "\n"
 
 

@@ -22,6 +22,8 @@ say so when entries are missing.
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 from pathlib import Path
 import re
@@ -264,6 +266,26 @@ ABLATIONS: dict[str, AblationTable] = {
     )
 }
 
+
+
+def _cpu_integration_table() -> AblationTable:
+    """The integration table's rows that run on CPU (the external row needs a frozen external
+    segmenter's masks in sim too) plus dense soft pooling from the pooling table, ours last."""
+    integ, pool = ABLATIONS["integration"], ABLATIONS["pooling"]
+    soft = dataclasses.replace(pool.row("soft"), label="Explicit Internal + Dense Soft Pooling",
+                               properties=(True, True, True))
+    ours = integ.row("e_internal_st")
+    rows = (*(integ.row(k) for k in ("a_baseline", "b_implicit", "d_internal_hard")), soft,
+            dataclasses.replace(ours, label=f"{ours.label} (top-k ST)"))
+    return AblationTable(key="integration_cpu", title="Affordance integration on the built-in task (CPU reproduction)",
+                         label="tab:ablation_affordance_integration_cpu", first_column=integ.first_column,
+                         properties=integ.properties, rows=rows,
+                         note="The integration table's rows that run on CPU, plus dense soft pooling; paper "
+                              "numbers are LIBERO averages.")
+
+
+ABLATIONS = {**{k: v for k, v in ABLATIONS.items() if k != "main_ablation"}, "integration_cpu": _cpu_integration_table(),
+             "main_ablation": ABLATIONS["main_ablation"]}
 
 # ============================================================================ our results
 @dataclass

@@ -61,6 +61,9 @@ class BackboneConfig:
     deepstack_visual_indexes: List[int] = field(default_factory=lambda: [1])
     image: ImageConfig = field(default_factory=ImageConfig)
     attn_implementation: str = "sdpa"
+    #: one batched attention call for same-size images and a matmul patch embedding in the vision
+    #: encoder (same weights and maths; affordvla.models.fused_vision); false: transformers' own
+    fused_vision: bool = True
     dtype: str = "float32"
     gradient_checkpointing: bool = False
     freeze_vision_encoder: bool = False
@@ -90,6 +93,9 @@ class PoolingConfig:
     #: extension (paper: 0): Fourier features of the selection's centroid on the patch grid are
     #: concatenated to the pooled feature before W_aff (affordvla.models.pooling.AffordanceEmbedder)
     position_frequencies: int = 0
+    #: the centroid's weights: ``selection`` (the pooling's own) or ``mask`` (the soft mask, sigmoid(G)
+    #: or the given coverage: sub-patch precise)
+    position_weights: str = "selection"
 
 
 @dataclass
@@ -149,6 +155,9 @@ class ActionHeadConfig:
     noise_s: float = 0.999
     num_timestep_buckets: int = 1000
     dropout: float = 0.0
+    #: DiT block form: ``groot`` (GR00T's gate-free AdaLN on the attention norm, as the paper keeps
+    #: it) or ``adaln_zero`` (the DiT paper's zero-initialised gated AdaLN on attention and MLP)
+    block: str = "groot"
 
 
 @dataclass
@@ -210,6 +219,11 @@ class DataConfig:
     batch_size: int = 8
     val_batch_size: int = 16
     num_workers: int = 0
+    #: lerobot: ``memory`` decodes every frame (resized) and reads every mask once at start-up,
+    #: episode by episode, through the same reader and checks, and serves samples from RAM;
+    #: ``none`` decodes per sample. A dataset over ``cache_max_gb`` is not cached (logged).
+    cache: str = "none"
+    cache_max_gb: float = 4.0
     seed: int = 0
     normalization: NormalizationConfig = field(default_factory=NormalizationConfig)
 

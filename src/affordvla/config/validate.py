@@ -74,6 +74,7 @@ def validate(cfg: DictConfig, check_data_paths: bool = True) -> TrainingSchedule
         _choice("pooling.normalization", cfg.pooling.normalization, ("sigmoid", "softmax"))
     if cfg.pooling.tau <= 0:
         raise ConfigError(f"pooling.tau={cfg.pooling.tau} must be > 0")
+    _choice("pooling.position_weights", cfg.pooling.position_weights, ("selection", "mask"))
     if not 0 <= cfg.pooling.position_frequencies <= 16:
         raise ConfigError(f"pooling.position_frequencies={cfg.pooling.position_frequencies} must lie in [0, 16] "
                           "(0: the paper's embedder)")
@@ -102,6 +103,7 @@ def validate(cfg: DictConfig, check_data_paths: bool = True) -> TrainingSchedule
             )
 
     ah = cfg.action_head
+    _choice("action_head.block", ah.block, ("groot", "adaln_zero"))
     if ah.hidden_dim % ah.num_heads:
         raise ConfigError(f"action_head.hidden_dim={ah.hidden_dim} must be divisible by action_head.num_heads={ah.num_heads}")
     if ah.num_inference_steps < 1 or ah.repeated_diffusion_steps < 1:
@@ -198,6 +200,9 @@ def _validate_data(data: DictConfig, recorded: bool = False) -> None:
         _choice(f"data.normalization.{key}", data.normalization[key], ("min_max", "mean_std", "identity"))
     if not 0.0 <= data.val_fraction < 1.0:
         raise ConfigError(f"data.val_fraction={data.val_fraction} must lie in [0, 1)")
+    _choice("data.cache", data.cache, ("none", "memory"))
+    if not data.cache_max_gb > 0:
+        raise ConfigError(f"data.cache_max_gb={data.cache_max_gb} must be > 0")
     if data.name != "lerobot":
         if data.image_size is None:
             raise ConfigError(f"data={data.name} renders images and needs data.image_size (an int)")

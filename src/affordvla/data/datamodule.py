@@ -133,8 +133,26 @@ class LeRobotDataModule(L.LightningDataModule):
                           exclude_rows=rep.bad_rows)
                 train.append(LeRobotChunkDataset(reader, src, self.cfg.modality, self.cfg.views, tr, **kw))
                 val.append(LeRobotChunkDataset(reader, src, self.cfg.modality, self.cfg.views, va, **kw))
+            if self.cfg.cache == "memory":
+                self._fill_cache(train + val)
             self._built = (train, val)
         return self._built
+
+    def _fill_cache(self, datasets) -> None:
+        import time
+
+        budget = int(self.cfg.cache_max_gb * 1e9)
+        need = sum(ds.cache_bytes() for ds in datasets)
+        if need > budget:
+            log.warning("data.cache=memory: the frames need %.2f GB > data.cache_max_gb=%.2f GB; decoding per sample "
+                        "instead (raise data.cache_max_gb to cache)", need / 1e9, self.cfg.cache_max_gb)
+            return
+        t0, frames = time.perf_counter(), sum(len(ds) for ds in datasets)
+        for ds in datasets:
+            ds.build_cache(budget)
+        log.info("data.cache=memory: %d frames x %d views decoded into %.0f MB in %.1f s", frames, len(self.cfg.views),
+                 need / 1e6, time.perf_counter() - t0)
+        self.cache_info = {"frames": frames, "bytes": need, "seconds": round(time.perf_counter() - t0, 2)}
 
     def stats(self) -> dict[str, dict[str, list[float]]]:
         from affordvla.data.lerobot_dataset import combine_stats, source_stats

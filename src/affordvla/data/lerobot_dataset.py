@@ -312,20 +312,83 @@ class LeRobotChunkDataset(Dataset):
             raise DatasetFormatError(f"mask {path} is {arr.shape[0]}x{arr.shape[1]} but its frame is {hw[0]}x{hw[1]}")
         return (arr > 127).astype(np.float32), True
 
+    # ----------------------------------------------------------------- in-memory cache
+    def cache_bytes(self) -> int:
+        """RAM the in-memory cache of this split would take (resized frames + one mask per column)."""
+        n, v = len(self.rows), len(self.cameras)
+        hws = [self._out_hw(cam) for cam in self.cameras]
+        img = sum(3 * h * w for h, w in hws) * n
+        columns = {self.modality.masks[k] for k in self.mask_keys}
+        return img + len(columns) * sum(h * w for h, w in hws) * n + n * v * len(columns)
+
+    def _out_hw(self, cam: str) -> tuple[int, int]:
+        return (self.image_size, self.image_size) if self.image_size else self.reader.frame_hw(cam)
+
+    def build_cache(self, max_bytes: int, progress=None) -> bool:
+        """Decode every frame of this split (episode by episode, in time order, through the reader's
+        checked decoding path) and read every mask once, keeping the resized uint8 results in RAM;
+        :meth:`__getitem__` then serves them with the same values as the uncached path (a test
+        compares every item). Returns False (nothing cached) when it would exceed ``max_bytes``."""
+        need = self.cache_bytes()
+        if need > max_bytes:
+            log.warning("%s: not caching %d frames in memory: %.2f GB > data.cache_max_gb=%.2f GB", self.reader.root,
+                        len(self.rows), need / 1e9, max_bytes / 1e9)
+            return False
+        n = len(self.rows)
+        images = [torch.empty((n, 3, *self._out_hw(cam)), dtype=torch.uint8) for cam in self.cameras]
+        columns = sorted({self.modality.masks[k] for k in self.mask_keys})
+        masks = {c: [torch.empty((n, *self._out_hw(cam)), dtype=torch.uint8) for cam in self.cameras] for c in columns}
+        valid = {c: torch.ones((n, len(self.cameras)), dtype=torch.bool) for c in columns}
+        key_of_column = {self.modality.masks[k]: k for k in self.mask_keys}
+        # contiguous runs of one episode: decoded together, in time order
+        ep_pos = self.reader.episode_positions(self.rows) if n else np.zeros(0, dtype=np.int64)
+        bounds = np.flatnonzero(np.diff(ep_pos)) + 1 if n else np.zeros(0, dtype=np.int64)
+        for lo, hi in zip(np.r_[0, bounds], np.r_[bounds, n]):
+            lo, hi = int(lo), int(hi)
+            rows = self.rows[lo:hi]
+            for v, cam in enumerate(self.cameras):
+                frames = self.reader.frames(cam, rows)
+                for j, frame in enumerate(frames):
+                    images[v][lo + j] = _resize(torch.from_numpy(np.ascontiguousarray(frame)).permute(2, 0, 1),
+                                                self.image_size, "bilinear")
+                for c in columns:
+                    key = key_of_column[c]
+                    for j, row in enumerate(rows.tolist()):
+                        m, ok = self._mask(key, v, row, self.reader.frame_hw(cam))
+                        masks[c][v][lo + j] = _resize(torch.from_numpy(m)[None], self.image_size, "nearest")[0].to(torch.uint8)
+                        valid[c][lo + j, v] = ok
+            if progress is not None:
+                progress(hi - lo)
+        self._cache = {
+            "images": torch.stack(images, dim=1),  # [N, V, 3, S, S]
+            "masks": {c: torch.stack(ms, dim=1) for c, ms in masks.items()},  # [N, V, S, S] in {0, 1}
+            "valid": valid,
+        }
+        return True
+
+    @property
+    def cached(self) -> bool:
+        return getattr(self, "_cache", None) is not None
+
     def __getitem__(self, i: int) -> dict:
         row = int(self.rows[i])
         end = int(self.episode_end[i])
-        images = []
-        for cam in self.cameras:
-            frame = self.reader.frames(cam, [row])[0]  # [H, W, 3]
-            images.append(_resize(torch.from_numpy(np.ascontiguousarray(frame)).permute(2, 0, 1), self.image_size, "bilinear"))
+        cache = getattr(self, "_cache", None)
+        if cache is not None:
+            images = cache["images"][i]
+        else:
+            frames = []
+            for cam in self.cameras:
+                frame = self.reader.frames(cam, [row])[0]  # [H, W, 3]
+                frames.append(_resize(torch.from_numpy(np.ascontiguousarray(frame)).permute(2, 0, 1), self.image_size, "bilinear"))
+            images = torch.stack(frames)
         last = min(row + self.chunk_size, end)
         chunk = self.action[row:last]
         pad = self.chunk_size - len(chunk)
         if pad:
             chunk = np.concatenate([chunk, np.repeat(chunk[-1:], pad, axis=0)])
         item = {
-            "images": torch.stack(images),
+            "images": images,
             "instruction": self.reader.task_of(row),
             "state": torch.from_numpy(self.state[row].copy()),
             "actions": torch.tensor(chunk),  # a copy: reader columns are read-only views
@@ -335,6 +398,11 @@ class LeRobotChunkDataset(Dataset):
         if self.mask_keys:
             valid = np.ones(len(self.views), dtype=bool)
             for key in self.mask_keys:
+                if cache is not None:
+                    column = self.modality.masks[key]
+                    item[key] = cache["masks"][column][i].float()
+                    valid &= cache["valid"][column][i].numpy()
+                    continue
                 masks = []
                 for v, cam in enumerate(self.cameras):
                     m, ok = self._mask(key, v, row, self.reader.frame_hw(cam))

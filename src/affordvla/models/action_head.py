@@ -68,8 +68,35 @@ class _Attention(nn.Module):
         return self.to_out(out.transpose(1, 2).reshape(b, n, d))
 
 
+def _feed_forward(dim: int, dropout: float) -> nn.Sequential:
+    """The blocks' 4x feed-forward (GELU, tanh approximation)."""
+    return nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(approximate="tanh"), nn.Dropout(dropout), nn.Linear(4 * dim, dim))
+
+
+class _GrootBlock(nn.Module):
+    """GR00T's DiT block (the paper keeps it unchanged): the attention's pre-norm is an AdaLayerNorm,
+    ``LN(x) * (1 + scale) + shift`` with ``(scale, shift) = Linear(SiLU(t_emb))`` and no gates; the
+    feed-forward's pre-norm is a plain LayerNorm; both residuals are ungated."""
+
+    def __init__(self, dim: int, num_heads: int, dropout: float, cross_attention: bool) -> None:
+        super().__init__()
+        self.cross_attention = cross_attention
+        self.norm1 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-5)
+        self.adaln = nn.Sequential(nn.SiLU(), nn.Linear(dim, 2 * dim))
+        self.attn = _Attention(dim, num_heads, dropout)
+        self.norm2 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-5)
+        self.mlp = _feed_forward(dim, dropout)
+
+    def forward(self, x: Tensor, temb: Tensor, context: Tensor, context_mask: Tensor) -> Tensor:
+        scale, shift = self.adaln(temb)[:, None, :].chunk(2, dim=-1)
+        h = self.norm1(x) * (1.0 + scale) + shift
+        x = x + (self.attn(h, context, context_mask) if self.cross_attention else self.attn(h, h, None))
+        return x + self.mlp(self.norm2(x))
+
+
 class _DiTBlock(nn.Module):
-    """AdaLN-Zero DiT block: (cross- or self-) attention then a 4x MLP."""
+    """AdaLN-Zero DiT block (the DiT paper's; ``action_head.block=adaln_zero``): shift, scale and a
+    zero-initialised gate for both the attention and the MLP, so the block starts as identity."""
 
     def __init__(self, dim: int, num_heads: int, dropout: float, cross_attention: bool) -> None:
         super().__init__()
@@ -77,12 +104,7 @@ class _DiTBlock(nn.Module):
         self.norm1 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
         self.attn = _Attention(dim, num_heads, dropout)
         self.norm2 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
-        self.mlp = nn.Sequential(
-            nn.Linear(dim, 4 * dim),
-            nn.GELU(approximate="tanh"),
-            nn.Dropout(dropout),
-            nn.Linear(4 * dim, dim),
-        )
+        self.mlp = _feed_forward(dim, dropout)
         # shift/scale/gate for attention and MLP; zero-init => block starts as identity.
         self.adaln = nn.Sequential(nn.SiLU(), nn.Linear(dim, 6 * dim))
         nn.init.zeros_(self.adaln[1].weight)
@@ -98,6 +120,10 @@ class _DiTBlock(nn.Module):
         x = x + gate1 * h
         h = self.norm2(x) * (1.0 + scale2) + shift2
         return x + gate2 * self.mlp(h)
+
+
+#: DiT block forms: ``groot`` (GR00T's, the paper's; the default), ``adaln_zero`` (DiT paper's)
+BLOCKS = {"groot": _GrootBlock, "adaln_zero": _DiTBlock}
 
 
 class FlowMatchingActionHead(nn.Module):
@@ -127,8 +153,11 @@ class FlowMatchingActionHead(nn.Module):
         noise_s: float = 0.999,
         num_timestep_buckets: int = 1000,
         dropout: float = 0.0,
+        block: str = "groot",
     ) -> None:
         super().__init__()
+        if block not in BLOCKS:
+            raise ValueError(f"block={block!r}; valid: {sorted(BLOCKS)}")
         for name, value in (
             ("cond_dim", cond_dim),
             ("state_dim", state_dim),
@@ -172,6 +201,7 @@ class FlowMatchingActionHead(nn.Module):
         self.noise_beta_beta = float(noise_beta_beta)
         self.noise_s = float(noise_s)
         self.num_timestep_buckets = num_timestep_buckets
+        self.block = block
 
         # Condition Z_t: LayerNorm + projection, once per forward.
         self.cond_norm = nn.LayerNorm(cond_dim)
@@ -195,13 +225,15 @@ class FlowMatchingActionHead(nn.Module):
         )
 
         self.blocks = nn.ModuleList(
-            _DiTBlock(hidden_dim, num_heads, dropout, cross_attention=(i % 2 == 0)) for i in range(num_layers)
+            BLOCKS[block](hidden_dim, num_heads, dropout, cross_attention=(i % 2 == 0)) for i in range(num_layers)
         )
 
+        # output: LN, then (shift, scale) modulation from the timestep embedding, then Linear
         self.norm_out = nn.LayerNorm(hidden_dim, elementwise_affine=False, eps=1e-6)
         self.adaln_out = nn.Sequential(nn.SiLU(), nn.Linear(hidden_dim, 2 * hidden_dim))
-        nn.init.zeros_(self.adaln_out[1].weight)
-        nn.init.zeros_(self.adaln_out[1].bias)
+        if block == "adaln_zero":
+            nn.init.zeros_(self.adaln_out[1].weight)
+            nn.init.zeros_(self.adaln_out[1].bias)
         self.proj_out = nn.Linear(hidden_dim, output_dim)
         self.action_decoder = nn.Sequential(
             nn.Linear(output_dim, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, action_dim)

@@ -152,6 +152,7 @@ class Qwen3VLBackbone(nn.Module):
         self._rope_takes_token_types = "mm_token_type_ids" in inspect.signature(model.model.get_rope_index).parameters
         self._prefix = tokenizer(f"{IM_START}user\n", add_special_tokens=False).input_ids
         self._suffix = tokenizer(f"{IM_END}\n{IM_START}assistant\n", add_special_tokens=False).input_ids
+        self._token_cache: dict[str, list[int]] = {}  # instruction -> token ids (instructions repeat)
 
     def _capture_pre_merger(self, module: nn.Module, args: tuple) -> None:
         self._captured = args[0]
@@ -182,7 +183,7 @@ class Qwen3VLBackbone(nn.Module):
         for text in instructions:
             if not isinstance(text, str) or not text.strip():
                 raise ValueError(f"instruction must be a non-empty string, got {text!r}")
-            words = self.tokenizer(text, add_special_tokens=False).input_ids
+            words = self._tokenize(text)
             rows.append(self._prefix + view_block * self.num_views + words + self._suffix + aff)
         length = max(len(r) for r in rows)
         pad = self.ids["<|endoftext|>"]
@@ -192,6 +193,29 @@ class Qwen3VLBackbone(nn.Module):
             ids[i, : len(r)] = torch.tensor(r)
             mask[i, : len(r)] = 1
         return ids.to(device), mask.to(device)
+
+    def _rope_positions(self, input_ids, attention_mask, mm_token_type_ids, grid_thw, views: int) -> torch.Tensor:
+        """3D M-RoPE position ids [3, B, L] from transformers' ``get_rope_index``, computed once per
+        distinct row: a row's positions depend only on its own ids and mask (right padding) and
+        its images' grids, which are the same for every image here. transformers loops over the
+        batch in Python, so a batch of 32 samples with 3 instructions costs 3 rows, not 32."""
+        uniq, inverse = torch.unique(input_ids, dim=0, return_inverse=True)
+        # one representative per distinct row (any occurrence: they are identical)
+        first = torch.zeros(len(uniq), dtype=torch.long, device=input_ids.device)
+        first.scatter_(0, inverse, torch.arange(len(input_ids), device=input_ids.device))
+        kw = dict(image_grid_thw=grid_thw[: len(uniq) * views], attention_mask=attention_mask[first])
+        if self._rope_takes_token_types:
+            kw["mm_token_type_ids"] = mm_token_type_ids[first]
+        position_ids, _ = self.model.model.get_rope_index(input_ids[first], **kw)
+        return position_ids[:, inverse]
+
+    def _tokenize(self, text: str) -> list[int]:
+        ids = self._token_cache.get(text)
+        if ids is None:
+            if len(self._token_cache) >= 4096:
+                self._token_cache.clear()
+            ids = self._token_cache[text] = list(self.tokenizer(text, add_special_tokens=False).input_ids)
+        return ids
 
     def forward(self, images: torch.Tensor, instructions: Sequence[str]) -> BackboneOutput:
         """``images`` [B, V, 3, H, W] uint8 or float in [0, 1]; ``instructions`` B strings."""
@@ -206,10 +230,7 @@ class Qwen3VLBackbone(nn.Module):
         input_ids, attention_mask = self.build_input_ids(instructions, device)
         is_image = input_ids == self.ids[IMAGE_PAD]
         mm_token_type_ids = is_image.int()
-        rope_kwargs = dict(image_grid_thw=grid_thw, attention_mask=attention_mask)
-        if self._rope_takes_token_types:
-            rope_kwargs["mm_token_type_ids"] = mm_token_type_ids
-        position_ids, _ = self.model.model.get_rope_index(input_ids, **rope_kwargs)
+        position_ids = self._rope_positions(input_ids, attention_mask, mm_token_type_ids, grid_thw, v)
         embeds = self.model.get_input_embeddings()(input_ids)
         is_aff = input_ids == self.ids[AFF_TOKEN]
         if self.num_aff_queries > 0:

@@ -36,6 +36,8 @@ __all__ = [
 ]
 
 POOLING: Registry["MaskPooling"] = Registry("pooling strategy")
+#: what the position features' centroid averages (AffordanceEmbedder)
+POSITION_WEIGHTS = ("selection", "mask")
 
 
 @dataclass
@@ -217,11 +219,20 @@ class AffordanceEmbedder(nn.Module):
     the selection lies: the centroid of the pooling weights on the patch ``grid`` (row, column in
     [-1, 1]) as Fourier features ``sin/cos(2^f pi c)``, f < position_frequencies, concatenated to
     the pooled feature. A small model trained from scratch reads "where to act" from this directly
-    instead of having to recover it from the pooled content."""
+    instead of having to recover it from the pooled content.
+
+    ``position_weights`` says which weights the centroid averages: ``selection`` (the pooling's
+    own weights: k patches for top-k, quantised to the patch grid) or ``mask`` (the soft mask:
+    sigmoid(G_t), or the given coverage mask, normalised; detached). The mask's per-patch coverage
+    places the target to a fraction of a patch, which the hard selection cannot."""
 
     def __init__(self, *, pooling: MaskPooling, vis_dim: int, llm_dim: int,
-                 grid: tuple[int, int] | None = None, position_frequencies: int = 0) -> None:
+                 grid: tuple[int, int] | None = None, position_frequencies: int = 0,
+                 position_weights: str = "selection") -> None:
         super().__init__()
+        if position_weights not in POSITION_WEIGHTS:
+            raise ValueError(f"position_weights={position_weights!r}; valid: {POSITION_WEIGHTS}")
+        self.position_weights = position_weights
         if position_frequencies < 0:
             raise ValueError(f"position_frequencies must be >= 0, got {position_frequencies}")
         if position_frequencies and grid is None:
@@ -237,12 +248,18 @@ class AffordanceEmbedder(nn.Module):
             self.register_buffer("coords", coords, persistent=False)
             self.register_buffer("freqs", (2.0 ** torch.arange(self.position_frequencies)) * torch.pi, persistent=False)
 
-    def _embed(self, out: PoolingOutput) -> Tensor:
+    def _embed(self, out: PoolingOutput, soft: Tensor | None = None) -> Tensor:
         x = out.pooled
         if self.position_frequencies:
             if out.weights.shape[1] != self.coords.shape[0]:
                 raise ValueError(f"pooling weights cover {out.weights.shape[1]} patches; the position grid has {self.coords.shape[0]}")
-            centroid = out.weights.to(self.coords.dtype) @ self.coords  # [B, 2]
+            weights = out.weights.to(self.coords.dtype)
+            if self.position_weights == "mask" and soft is not None:
+                soft = soft.detach().flatten(1).to(self.coords.dtype)
+                total = soft.sum(dim=1, keepdim=True)
+                # an all-zero mask has no centroid of its own: keep the selection's (the fallback's)
+                weights = torch.where(total > 1e-6, soft / total.clamp_min(1e-6), weights)
+            centroid = weights @ self.coords  # [B, 2]
             ang = centroid.unsqueeze(-1) * self.freqs  # [B, 2, F]
             pos = torch.cat([ang.sin(), ang.cos()], dim=-1).flatten(1)  # [B, 4F]
             x = torch.cat([x, pos.to(x.dtype)], dim=-1)
@@ -251,12 +268,13 @@ class AffordanceEmbedder(nn.Module):
     def from_logits(self, features: Tensor, logits: Tensor) -> tuple[Tensor, PoolingOutput]:
         """r_t = W_aff(pool(P_t, G_t)) with the predicted logits."""
         out = self.pooling(features, logits)
-        return self._embed(out), out
+        soft = torch.sigmoid(logits.float()) if self.position_weights == "mask" else None
+        return self._embed(out, soft), out
 
     def from_mask(self, features: Tensor, mask: Tensor) -> tuple[Tensor, PoolingOutput]:
         """r_t = W_aff(region mean of P_t under a given mask)."""
         out = self.pooling.pool_mask(features, mask)
-        return self._embed(out), out
+        return self._embed(out, mask.float() if self.position_weights == "mask" else None), out
 
 
 def build_pooling(name: str, **kwargs) -> MaskPooling:

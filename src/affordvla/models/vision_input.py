@@ -120,10 +120,13 @@ def build_image_processor(spec: VisionInputSpec):
     Saved next to a model by :meth:`Qwen3VLBackbone.save_pretrained`, so a saved folder is a
     complete local Qwen3-VL snapshot; training itself uses the batched torch path above.
     """
-    from transformers.models.qwen2_vl.image_processing_qwen2_vl import Qwen2VLImageProcessor
+    try:  # the PIL backend needs no torchvision (the training stack does not install it)
+        from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil as Processor
+    except ImportError:  # transformers releases without it (the GPU machines' 5.17) have torchvision
+        from transformers.models.qwen2_vl.image_processing_qwen2_vl import Qwen2VLImageProcessor as Processor
 
     pixels = spec.resize_to[0] * spec.resize_to[1]
-    return Qwen2VLImageProcessor(
+    return Processor(
         patch_size=spec.patch_size,
         merge_size=spec.merge_size,
         temporal_patch_size=spec.temporal_patch_size,

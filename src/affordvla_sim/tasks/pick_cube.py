@@ -184,14 +184,44 @@ class PickCubeTask:
         self.instruction = f"pick up the {self.spec.colours[self.target]} cube"
         self._obs = self.env.reset()
         self.steps = 0
+        self._diag = {"closed": False, "close_step": None, "grasp_xy_err_cm": None, "grasp_z_above_cm": None,
+                      "nearest_cube_at_close": None, "max_lift_cm": {}}
         return self._obs
 
     def step(self, action: np.ndarray) -> None:
         action = np.asarray(action, dtype=np.float64).reshape(-1)
         if action.shape != (self.action_dim,):
             raise ValueError(f"pick_cube: action must have {self.action_dim} values, got {action.shape}")
+        if action[-1] > 0 and not self._diag["closed"]:
+            self._note_close()
         self._obs, _, _, _ = self.env.step(np.clip(action, -1.0, 1.0))
         self.steps += 1
+        rest = self.env.table_offset[2] + self.spec.cube_half_size
+        lifts = self._diag["max_lift_cm"]
+        for i in self.present:
+            lifts[i] = max(lifts.get(i, 0.0), 100.0 * float(self.cube_pos(i)[2] - rest))
+
+    # ---- diagnostics (privileged; for failure analysis only, never sent to the policy) ---------
+    def _note_close(self) -> None:
+        """Where the gripper was, relative to the target, when the policy first closed it."""
+        eef = self.eef_pos()
+        d = self._diag
+        d.update(closed=True, close_step=self.steps)
+        err = eef - self.cube_pos()
+        d["grasp_xy_err_cm"] = round(100.0 * float(np.linalg.norm(err[:2])), 2)
+        d["grasp_z_above_cm"] = round(100.0 * float(err[2]), 2)
+        dist = {i: float(np.linalg.norm((eef - self.cube_pos(i))[:2])) for i in self.present}
+        d["nearest_cube_at_close"] = self.spec.colours[min(dist, key=dist.get)]
+
+    def episode_info(self) -> dict[str, Any]:
+        """The episode's outcome class and grasp geometry (see :func:`outcome`)."""
+        d = self._diag
+        lifts = {self.spec.colours[i]: round(v, 2) for i, v in d["max_lift_cm"].items()}
+        target = self.spec.colours[self.target]
+        return {"outcome": outcome(self.success(), d["closed"], lifts, target),
+                "close_step": d["close_step"], "grasp_xy_err_cm": d["grasp_xy_err_cm"],
+                "grasp_z_above_cm": d["grasp_z_above_cm"], "nearest_cube_at_close": d["nearest_cube_at_close"],
+                "max_lift_cm": lifts}
 
     # ---- observations --------------------------------------------------------------------
     def state(self) -> np.ndarray:
@@ -271,6 +301,25 @@ class PickCubeTask:
             self._renderer.close()
             self._renderer = None
         self.env.close()
+
+
+#: episode outcome classes (``episode_info()["outcome"]``), the failure analysis' categories
+OUTCOMES = ("success", "wrong_cube", "never_closed", "missed_grasp", "lifted_too_low")
+
+
+def outcome(success: bool, closed: bool, max_lift_cm: dict[str, float], target: str) -> str:
+    """``success``; ``wrong_cube`` (another cube rose >= 1 cm); ``never_closed`` (the gripper never
+    closed); ``missed_grasp`` (closed, the target rose < 1 cm); ``lifted_too_low`` (the target rose,
+    but not to the success height: it slipped, or the episode ran out)."""
+    if success:
+        return "success"
+    if any(v >= 1.0 for c, v in max_lift_cm.items() if c != target):
+        return "wrong_cube"
+    if not closed:
+        return "never_closed"
+    if max_lift_cm.get(target, 0.0) < 1.0:
+        return "missed_grasp"
+    return "lifted_too_low"
 
 
 def _quat_to_axis_angle(q_xyzw: np.ndarray) -> np.ndarray:

@@ -456,6 +456,10 @@ class LeRobotReader:
                 fix="restore the task metadata (meta/tasks.parquet or meta/tasks.jsonl)",
             ) from None
 
+    def episode_positions(self, rows) -> np.ndarray:
+        """Position in :attr:`episodes` of the episode holding each global row."""
+        return self._row_ep_pos[np.asarray(rows, dtype=np.int64)]
+
     def episode_of(self, row: int) -> Episode:
         return self.episodes[int(self._row_ep_pos[row])]
 

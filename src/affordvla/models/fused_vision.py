@@ -1,0 +1,92 @@
+"""Fused forms of two Qwen3-VL vision-encoder parts, numerically the same model.
+
+transformers' Qwen3-VL vision encoder was written for one large variable-resolution image at a
+time. A VLA batch is the opposite: many small images of one size (B x V of them). Two parts then
+cost far more than their arithmetic on a CPU (and, less so, on a GPU without FlashAttention):
+
+* **attention** (``Qwen3VLVisionAttention``): for every implementation but FlashAttention it
+  splits the packed sequence at ``cu_seqlens`` and calls attention once per image, so a batch of
+  32 two-view samples makes 64 tiny SDPA calls per layer, forward and backward. When every image
+  has the same number of patches the split is a reshape: one batched SDPA call over
+  ``[num_images, heads, patches, head_dim]`` computes exactly the same attention.
+* **patch embedding** (``Qwen3VLVisionPatchEmbed``): a ``Conv3d`` whose kernel equals its stride
+  is a matrix product of the flattened patch rows with the flattened kernel; ``F.linear`` on the
+  same weight does it without the convolution machinery (its backward was ~12% of a CPU step).
+
+:func:`fuse_vision_encoder` swaps the two ``forward`` methods of a built model in place. No
+parameter, buffer or state-dict key changes, so checkpoints are interchangeable both ways, and
+the unequal-length case (or FlashAttention, already fused) falls back to transformers' own code.
+"""
+
+from __future__ import annotations
+
+import types
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["fuse_vision_encoder", "is_fused"]
+
+_FUSED_ATTR = "_affordvla_fused"
+
+
+def _patch_embed_forward(self, hidden_states: torch.Tensor) -> torch.Tensor:
+    w = self.proj.weight
+    x = hidden_states.reshape(-1, w[0].numel()).to(w.dtype)
+    return F.linear(x, w.reshape(w.shape[0], -1), self.proj.bias)
+
+
+def _make_attention_forward(original):
+    from transformers.models.qwen3_vl.modeling_qwen3_vl import apply_rotary_pos_emb_vision
+
+    def forward(self, hidden_states, cu_seqlens, position_embeddings=None, max_seqlen=None, **kwargs):
+        impl = getattr(self.config, "_attn_implementation", "sdpa")
+        n = hidden_states.shape[0]
+        lengths = cu_seqlens[1:] - cu_seqlens[:-1]
+        # The batched path is taken only for SDPA (or eager, which is the same maths) and images of
+        # one size; the length check reads cu_seqlens, which the vision tower builds on the host's
+        # side of the grid (a tiny tensor), once per layer.
+        if impl not in ("sdpa", "eager") or lengths.numel() < 2 or bool((lengths != lengths[0]).any()):
+            return original(hidden_states, cu_seqlens, position_embeddings=position_embeddings, max_seqlen=max_seqlen, **kwargs)
+        m = lengths.numel()
+        per = n // m
+        q, k, v = self.qkv(hidden_states).reshape(n, 3, self.num_heads, -1).permute(1, 0, 2, 3).unbind(0)
+        cos, sin = position_embeddings
+        q, k = apply_rotary_pos_emb_vision(q, k, cos, sin)
+        # [n, H, d] -> [images, H, patches, d]
+        q, k, v = (t.reshape(m, per, self.num_heads, -1).transpose(1, 2) for t in (q, k, v))
+        out = F.scaled_dot_product_attention(
+            q, k, v, dropout_p=self.attention_dropout if self.training else 0.0, scale=self.scaling
+        )
+        out = out.transpose(1, 2).reshape(n, -1)
+        return self.proj(out)
+
+    return forward
+
+
+def fuse_vision_encoder(visual: nn.Module) -> int:
+    """Swap the fused forwards into every vision attention and the patch embedding of ``visual``
+    (a ``Qwen3VLVisionModel``). Idempotent; returns the number of modules changed."""
+    from transformers.models.qwen3_vl.modeling_qwen3_vl import Qwen3VLVisionAttention, Qwen3VLVisionPatchEmbed
+
+    changed = 0
+    for module in visual.modules():
+        if getattr(module, _FUSED_ATTR, False):
+            continue
+        if isinstance(module, Qwen3VLVisionAttention):
+            module.forward = types.MethodType(_make_attention_forward(module.forward), module)
+        elif isinstance(module, Qwen3VLVisionPatchEmbed):
+            proj = module.proj
+            if tuple(proj.kernel_size) != tuple(proj.stride) or any(p != 0 for p in proj.padding):
+                continue  # not a pure patchifying convolution: keep the convolution
+            module.forward = types.MethodType(_patch_embed_forward, module)
+        else:
+            continue
+        setattr(module, _FUSED_ATTR, True)
+        changed += 1
+    return changed
+
+
+def is_fused(visual: nn.Module) -> bool:
+    return any(getattr(m, _FUSED_ATTR, False) for m in visual.modules())

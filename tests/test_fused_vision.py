@@ -1,0 +1,92 @@
+"""The fused vision encoder (one batched attention call, matmul patch embedding) computes what
+transformers' own Qwen3-VL vision encoder computes, forward and backward, with the same weights."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+
+from affordvla.build import build_backbone
+from affordvla.fit import compose_config
+from affordvla.models.fused_vision import fuse_vision_encoder, is_fused
+
+
+def _backbones():
+    cfg = compose_config(["backbone=tiny", "backbone.fused_vision=false", "backbone.image.resize_to=[64,96]"])
+    torch.manual_seed(0)
+    stock = build_backbone(cfg, num_aff_queries=4)
+    fused = copy.deepcopy(stock)
+    assert fuse_vision_encoder(fused.visual) == cfg.backbone.vision_depth + 1  # every attention + the patch embed
+    assert is_fused(fused.visual) and not is_fused(stock.visual)
+    assert fuse_vision_encoder(fused.visual) == 0  # idempotent
+    return stock, fused
+
+
+def test_fused_vision_equals_transformers_forward_and_backward():
+    stock, fused = _backbones()
+    assert stock.state_dict().keys() == fused.state_dict().keys()
+    g = torch.Generator().manual_seed(1)
+    images = torch.randint(0, 256, (3, 2, 3, 64, 96), dtype=torch.uint8, generator=g)
+    texts = ["pick up the red cube", "open the drawer", "push the green ball to the left"]
+    outs = []
+    for bb in (stock, fused):
+        bb.zero_grad()
+        out = bb(images, texts)
+        loss = out.patch_features.square().mean() + out.hidden[out.hidden_mask].square().mean() + out.aff_states.sum()
+        loss.backward()
+        grads = {n: p.grad.clone() for n, p in bb.visual.named_parameters() if p.grad is not None}
+        outs.append((out, grads))
+    (a, ga), (b, gb) = outs
+    torch.testing.assert_close(b.patch_features, a.patch_features, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(b.hidden, a.hidden, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(b.aff_states, a.aff_states, rtol=1e-5, atol=1e-5)
+    assert ga.keys() == gb.keys() and "patch_embed.proj.weight" in ga
+    for name in ga:
+        # fp32 sums over thousands of patch rows in another order: compare at the gradient's scale
+        scale = float(ga[name].abs().max())
+        torch.testing.assert_close(gb[name], ga[name], rtol=1e-4, atol=1e-5 * scale, msg=lambda m: f"gradient of {name}: {m}")
+
+
+def test_fused_attention_makes_one_sdpa_call_per_layer(monkeypatch):
+    stock, fused = _backbones()
+    calls = {"n": 0}
+    real = torch.nn.functional.scaled_dot_product_attention
+
+    def counting(*args, **kwargs):
+        calls["n"] += 1
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention", counting)
+    images = torch.zeros(4, 2, 3, 64, 96, dtype=torch.uint8)
+    with torch.no_grad():
+        fused.visual(*_pixels(fused, images))
+    assert calls["n"] == fused.model.config.vision_config.depth  # 8 images, one call per layer
+    calls["n"] = 0
+    with torch.no_grad():
+        stock.visual(*_pixels(stock, images))
+    assert calls["n"] == 8 * stock.model.config.vision_config.depth  # transformers: one per image
+
+
+def _pixels(bb, images):
+    from affordvla.models.vision_input import patchify, preprocess_images
+
+    return patchify(preprocess_images(images.flatten(0, 1), bb.vision), bb.vision)
+
+
+def test_unequal_images_fall_back_to_transformers():
+    stock, fused = _backbones()
+    # two packed images of different sizes: the split path must be used, with the same result
+    x = torch.randn(4 * 6 + 2 * 4, stock.visual.config.in_channels * 2 * 16 * 16)
+    grid = torch.tensor([[1, 4, 6], [1, 2, 4]])
+    with torch.no_grad():
+        a = stock.visual(x, grid_thw=grid).last_hidden_state
+        b = fused.visual(x, grid_thw=grid).last_hidden_state
+    torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("fused_flag", [True, False])
+def test_config_switch(fused_flag):
+    cfg = compose_config(["backbone=tiny", f"backbone.fused_vision={str(fused_flag).lower()}"])
+    assert is_fused(build_backbone(cfg, num_aff_queries=4).visual) is fused_flag
