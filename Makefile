@@ -46,7 +46,9 @@ test: setup setup-benchmarks
 test-all: setup setup-benchmarks
 	$(PY) -m pytest -q
 
-demo: setup
+# the two venvs install side by side (pip is mostly I/O): ~1 min of the demo's 15 saved on a fresh clone
+demo:
+	$(MAKE) --no-print-directory -j2 setup
 	$(PY) -m affordvla.fit experiment=quickstart
 
 # the CPU ablation rows of the README (same task, data, seeds and evaluation as the demo)
