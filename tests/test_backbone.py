@@ -137,9 +137,9 @@ def test_build_image_processor_matches_the_torch_path() -> None:
 
 
 def _qwen_processor(shortest: int, longest: int):
-    from transformers.models.qwen2_vl.image_processing_qwen2_vl import Qwen2VLImageProcessor
+    from affordvla.models.vision_input import qwen_image_processor_class
 
-    return Qwen2VLImageProcessor(
+    return qwen_image_processor_class()(
         patch_size=16,
         merge_size=2,
         temporal_patch_size=2,

@@ -114,19 +114,27 @@ def unpatchify_raster(rows: torch.Tensor, spec: VisionInputSpec) -> torch.Tensor
     return x.permute(2, 0, 3, 1, 4).reshape(3, gh * p, gw * p)
 
 
+def qwen_image_processor_class():
+    """transformers' Qwen2-VL image processor: its PIL backend where the release has one (it needs no
+    torchvision, which the training stack does not install), else the torchvision one."""
+    try:
+        from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
+
+        return Qwen2VLImageProcessorPil
+    except ImportError:  # older releases (the GPU machines' 5.17) ship torchvision beside it
+        from transformers.models.qwen2_vl.image_processing_qwen2_vl import Qwen2VLImageProcessor
+
+        return Qwen2VLImageProcessor
+
+
 def build_image_processor(spec: VisionInputSpec):
     """transformers' Qwen-VL image processor configured like ``spec`` (built offline).
 
     Saved next to a model by :meth:`Qwen3VLBackbone.save_pretrained`, so a saved folder is a
     complete local Qwen3-VL snapshot; training itself uses the batched torch path above.
     """
-    try:  # the PIL backend needs no torchvision (the training stack does not install it)
-        from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil as Processor
-    except ImportError:  # transformers releases without it (the GPU machines' 5.17) have torchvision
-        from transformers.models.qwen2_vl.image_processing_qwen2_vl import Qwen2VLImageProcessor as Processor
-
     pixels = spec.resize_to[0] * spec.resize_to[1]
-    return Processor(
+    return qwen_image_processor_class()(
         patch_size=spec.patch_size,
         merge_size=spec.merge_size,
         temporal_patch_size=spec.temporal_patch_size,
