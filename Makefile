@@ -36,6 +36,9 @@ $(STAMP): pyproject.toml requirements/lock.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -r requirements/lock.txt
+	@# packages earlier locks installed and this one drops (torchvision 0.29 needs torch 2.14 and
+	@# breaks torchmetrics' import under the lock's torch 2.13): removed from an existing venv
+	$(PY) -m pip uninstall --quiet -y torchvision 2>/dev/null || true
 	$(PY) -m pip install --quiet --no-deps -e .
 	$(PY) -c "import affordvla, torch, transformers, lightning; print('affordvla', affordvla.__version__, '| torch', torch.__version__, '| transformers', transformers.__version__)"
 	touch $(STAMP)
