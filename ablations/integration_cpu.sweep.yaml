@@ -18,7 +18,7 @@
 #
 # Offline (no server; the same commands, one after the other, failed runs reported and skipped):
 #   python -m affordvla.sweep ablations/integration_cpu.sweep.yaml dry_run=true     # print the commands
-#   python -m affordvla.sweep ablations/integration_cpu.sweep.yaml [max_runs=N] [preset=tiny] [key=value ...]
+#   python -m affordvla.sweep ablations/integration_cpu.sweep.yaml [max_runs=N] [preset=tiny] [-- FIT_OVERRIDE ...]
 # or Hydra's multirun: python -m affordvla.fit -m experiment=ablation_integration_a_baseline,ablation_integration_b_implicit seed=0,1
 # The whole table, trained, evaluated and rendered beside the paper's numbers:
 #   python -m affordvla.ablate table=integration_cpu preset=cpu seeds=[0,1]

@@ -16,7 +16,7 @@
 #
 # Offline (no server; the same commands, one after the other, failed runs reported and skipped):
 #   python -m affordvla.sweep ablations/main_ablation.sweep.yaml dry_run=true     # print the commands
-#   python -m affordvla.sweep ablations/main_ablation.sweep.yaml [max_runs=N] [preset=tiny] [key=value ...]
+#   python -m affordvla.sweep ablations/main_ablation.sweep.yaml [max_runs=N] [preset=tiny] [-- FIT_OVERRIDE ...]
 # or Hydra's multirun: python -m affordvla.fit -m experiment=ablation_main_a_baseline,ablation_main_b_external seed=0,1
 # The whole table, trained, evaluated and rendered beside the paper's numbers:
 #   python -m affordvla.ablate table=main_ablation preset=tiny seeds=[0,1,2]

@@ -15,7 +15,7 @@
 #
 # Offline (no server; the same commands, one after the other, failed runs reported and skipped):
 #   python -m affordvla.sweep ablations/training_strategy.sweep.yaml dry_run=true     # print the commands
-#   python -m affordvla.sweep ablations/training_strategy.sweep.yaml [max_runs=N] [preset=tiny] [key=value ...]
+#   python -m affordvla.sweep ablations/training_strategy.sweep.yaml [max_runs=N] [preset=tiny] [-- FIT_OVERRIDE ...]
 # or Hydra's multirun: python -m affordvla.fit -m experiment=ablation_training_one_stage_gt,ablation_training_one_stage_pred seed=0,1
 # The whole table, trained, evaluated and rendered beside the paper's numbers:
 #   python -m affordvla.ablate table=training_strategy preset=tiny seeds=[0,1,2]

@@ -205,7 +205,7 @@ def test_bad_preset_exits_2_naming_key(tmp_path, capsys):
     bad.write_text("fit: []\nsimm: pick_cube\n")
     assert A.main(["table=pooling", f"preset={bad}"]) == 2
     err = capsys.readouterr().err
-    assert "simm" in err and "valid preset keys" in err
+    assert "simm" in err and "valid keys" in err
     bad.write_text("sim: libero_nope\n")
     assert A.main(["table=pooling", f"preset={bad}"]) == 2
     assert "sim='libero_nope'" in capsys.readouterr().err

@@ -282,17 +282,17 @@ def test_model_segmenter_end_to_end(dataset, tmp_path):
     ("args", "message"),
     [
         (["segmenter=color_prompt", "colour=red"], "unknown key 'colour'; valid keys: dataset, segmenter, views, preset"),
-        (["segmenter=colour_prompt"], "unknown segmenter 'colour_prompt'; valid choices: " + ", ".join(SEGMENTERS.names())),
-        (["segmenter=color_prompt", "preset=droid"], "unknown preset 'droid'; valid choices: libero"),
+        (["segmenter=colour_prompt"], "segmenter='colour_prompt' is not a valid choice; valid choices: " + ", ".join(SEGMENTERS.names())),
+        (["segmenter=color_prompt", "preset=droid"], "preset='droid' is not a valid choice; valid choices: libero"),
         (["segmenter=color_prompt", "views=primary"], "add preset=libero"),
         (["segmenter=color_prompt", "views=front:observation.images.front"], "observation.images.image, observation.images.wrist_image"),
-        (["segmenter=color_prompt", "batch_size=zero"], "expected an integer"),
+        (["segmenter=color_prompt", "batch_size=zero"], "batch_size=zero: expected int"),
         (["segmenter=color_prompt", "model_path=/x"], "does not take model_path; it takes: threshold"),
         (["segmenter=model", "preset=libero"], "model_path"),
         (["segmenter=model", "model_path=/no/such/model"], "is not a directory"),
         (["segmenter=sim_gt", "threshold=0.3"], "does not take threshold"),
         (["segmenter"], "is not key=value"),
-        ([], "segmenter=NAME is required"),
+        ([], "segmenter is required"),
     ],
 )
 def test_bad_arguments_exit_2(dataset, capsys, args, message):
@@ -306,7 +306,7 @@ def test_missing_dataset_exit_2(tmp_path, capsys):
     assert main([f"dataset={tmp_path / 'nope'}", "segmenter=color_prompt"]) == 2
     assert "does not exist" in capsys.readouterr().err
     assert main(["segmenter=color_prompt"]) == 2
-    assert "dataset=PATH is required" in capsys.readouterr().err
+    assert "dataset is required" in capsys.readouterr().err
     (tmp_path / "empty").mkdir()
     assert main([f"dataset={tmp_path / 'empty'}", "segmenter=color_prompt"]) == 2
     assert "not a readable LeRobot dataset" in capsys.readouterr().err

@@ -67,7 +67,7 @@ def test_summary_reports_failure_outcomes_and_grasp_offsets():
 
 @pytest.mark.parametrize("args, needle", [
     (["checkpoint=x", "trails=3"], "trails"),
-    (["checkpoint=x", "sim=pick_cubes"], "unknown sim='pick_cubes'"),
+    (["checkpoint=x", "sim=pick_cubes"], "sim='pick_cubes' is not a valid choice"),
     (["checkpoint=x", "spec.colour=red"], "unknown spec keys ['colour']"),
     (["checkpoint=x", "trials=0"], "trials=0"),
     (["checkpoint=x", "protocol.views.primary=sideview"], "cameras {'primary': 'sideview'}"),
@@ -84,7 +84,7 @@ def test_config_errors_exit_2_before_any_work(args, needle, capsys):
 
 def test_checkpoint_mismatch_is_caught(tiny_checkpoint):
     from affordvla.checkpoint import checkpoint_config, read_checkpoint
-    from affordvla.evaluate import EvalConfigError
+    from affordvla.errors import ConfigError as EvalConfigError
 
     pcfg = checkpoint_config(read_checkpoint(tiny_checkpoint))
     cfg = compose_eval_config([f"checkpoint={tiny_checkpoint}", "protocol.execute_steps=99"])

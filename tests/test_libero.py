@@ -11,7 +11,8 @@ import textwrap
 import numpy as np
 import pytest
 
-from affordvla.evaluate import EvalConfigError, compose_eval_config, main, suite_plan, validate
+from affordvla.errors import ConfigError as EvalConfigError
+from affordvla.evaluate import compose_eval_config, main, suite_plan, validate
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 

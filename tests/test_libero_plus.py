@@ -9,7 +9,8 @@ import textwrap
 
 import pytest
 
-from affordvla.evaluate import EvalConfigError, compose_eval_config, main, select_plus_tasks, validate
+from affordvla.errors import ConfigError as EvalConfigError
+from affordvla.evaluate import compose_eval_config, main, select_plus_tasks, validate
 from affordvla_sim.tasks.libero_plus import (ASSETS_FIX, CATEGORIES, base_name, category_key, classify,
                                              libero_language, load_classification)
 from tests.test_libero import require_libero_python

@@ -195,8 +195,8 @@ def test_serve_cli_binds_localhost_and_answers(tiny_checkpoint):
 @pytest.mark.parametrize("args, needle", [
     (["checkpoint=/nope.ckpt"], "does not exist"),
     (["chekpoint=x"], "unknown key 'chekpoint'"),
-    (["checkpoint=x", "port=abc"], "expected a value of type"),
-    ([], "checkpoint=PATH is required"),
+    (["checkpoint=x", "port=abc"], "port=abc: expected int"),
+    ([], "checkpoint is required"),
 ])
 def test_serve_cli_bad_arguments_exit_2(args, needle, capsys):
     from affordvla.serve import main

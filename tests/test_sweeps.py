@@ -91,7 +91,7 @@ def test_every_sweep_run_composes_and_validates_with_the_preset(preset, paper_en
 
     p = load_preset(preset)
     for table, path in SWEEP_FILES.items():
-        sw, runs = S.plan(S.RunnerArgs(path, preset=preset))
+        sw, runs = S.plan(S.SweepArgs(str(path), preset=preset))
         assert len(runs) == 3 * len(ABLATIONS[table].rows)
         by_row: dict[str, list[str]] = {}
         for params, argv in runs:
@@ -161,7 +161,7 @@ def test_runs_are_written_as_wandb_writes_them_with_macros(tmp_path, monkeypatch
 )
 def test_malformed_sweep_files_fail_naming_file_and_key(tmp_path, capsys, text, key, needle):
     p = _write(tmp_path, text)
-    with pytest.raises(S.SweepError) as err:
+    with pytest.raises(S.ConfigError) as err:
         S.load_sweep(p)
     msg = str(err.value)
     assert str(p) in msg and key in msg and needle in msg, msg
@@ -183,7 +183,7 @@ def test_bad_runner_arguments_exit_2(tmp_path, capsys):
 
 def test_dry_run_prints_the_agents_commands(capsys):
     path = SWEEP_FILES["pooling"]
-    assert S.main([str(path), "dry_run=true", "max_runs=4", "trainer.max_steps=3"]) == 0
+    assert S.main([str(path), "dry_run=true", "max_runs=4", "--", "trainer.max_steps=3"]) == 0
     out = capsys.readouterr().out
     cmds = [line.split(": ", 1)[1] for line in out.splitlines() if line.startswith("[sweep] run ")]
     expected = [
@@ -230,7 +230,7 @@ def test_sweep_with_two_real_tiny_runs(tmp_path, capsys):
     runs = tmp_path / "runs"
     extra = [*TEST_SCALE, "trainer.max_steps=2", "trainer.val_check_interval=2", "trainer.limit_val_batches=1",
              "logger=csv", f"run_dir={runs}/${{name}}/seed${{seed}}"]
-    rc = S.main([str(SWEEP_FILES["pooling"]), "max_runs=2", *extra])
+    rc = S.main([str(SWEEP_FILES["pooling"]), "max_runs=2", "--", *extra])
     out = capsys.readouterr().out
     assert rc == 0, out
     assert "2/2 run(s) succeeded" in out

@@ -49,9 +49,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
-from omegaconf import MISSING, DictConfig, OmegaConf
-from omegaconf.errors import OmegaConfBaseException
+from omegaconf import DictConfig, OmegaConf
 
+from affordvla import cli
+from affordvla.errors import ConfigError
 from affordvla.tables import ABLATIONS, SeedResult, ablation_table
 from affordvla.utils.io import atomic_write_text
 from affordvla.utils.proc import kill_process_group
@@ -60,10 +61,6 @@ LAUNCH = ("missing", "never", "all")
 EVALUATE = ("missing", "never", "all")
 #: evaluation through the training callback: only the final checkpoint (at_end)
 _NEVER_STEPS = 1_000_000_000
-
-
-class AblateError(ValueError):
-    """Invalid arguments or preset; the message names the key and the valid options."""
 
 
 @dataclass
@@ -92,25 +89,22 @@ class PresetConfig:
 
 @dataclass
 class AblateConfig:
-    table: str = MISSING
-    preset: str = "tiny"
-    seeds: List[int] = field(default_factory=lambda: [0])
-    launch: str = "missing"
-    evaluate: str = "missing"
-    runs_dir: str = "runs/ablate"
-    trials: Optional[int] = None
-    workers: Optional[int] = None
-    rows: Optional[List[str]] = None
-    overrides: List[str] = field(default_factory=list)
-    dry_run: bool = False
-    verbose: bool = False
+    table: str = cli.option(help="the ablation table to run (affordvla.tables.ABLATIONS)", choices=lambda: list(ABLATIONS))
+    preset: str = cli.option("tiny", "configs/ablate/<preset>.yaml (tiny, cpu, paper) or a path to a preset YAML file")
+    seeds: List[int] = cli.option(help="training seeds per row, e.g. [0,1,2]", default_factory=lambda: [0])
+    launch: str = cli.option("missing", "which runs to train: missing (unfinished), never, all (retrain)", choices=LAUNCH)
+    evaluate: str = cli.option("missing", "which final checkpoints to evaluate in the sim", choices=EVALUATE)
+    runs_dir: str = cli.option("runs/ablate", "run folders go to <runs_dir>/<table>/<experiment>/seed<k>")
+    trials: Optional[int] = cli.option(None, "sim episodes per seed (null: the preset's)")
+    workers: Optional[int] = cli.option(None, "sim workers (null: the preset's)")
+    rows: Optional[List[str]] = cli.option(None, "a subset of the table's rows, by row key or experiment (null: all)")
+    overrides: List[str] = cli.option(help="extra fit overrides for every run, after the preset's (also: every argument after --)",
+                                      default_factory=list)
+    dry_run: bool = cli.option(False, "print the plan and the commands only")
+    verbose: bool = cli.option(False, "stream the subprocesses' output")
 
 
 # ============================================================================ config
-def _keys(cls) -> str:
-    return ", ".join(f.name for f in dataclasses.fields(cls))
-
-
 def preset_dir() -> Path:
     from affordvla.config.store import config_dir
 
@@ -127,20 +121,15 @@ def load_preset(name: str) -> PresetConfig:
     if not (name.endswith((".yaml", ".yml")) or path.is_file()):
         known = presets()
         if name not in known:
-            raise AblateError(f"preset={name!r} is not a preset; valid: {', '.join(known) or '(none)'} "
+            raise ConfigError(f"preset={name!r} is not a preset; valid: {', '.join(known) or '(none)'} "
                               f"(configs/ablate/), or a path to a preset YAML file")
         path = known[name]
     if not path.is_file():
-        raise AblateError(f"preset={name!r}: no such file")
+        raise ConfigError(f"preset={name!r}: no such file")
     try:
-        merged = OmegaConf.merge(OmegaConf.structured(PresetConfig), OmegaConf.load(path))
-        preset: PresetConfig = OmegaConf.to_object(merged)  # type: ignore[assignment]
-    except OmegaConfBaseException as exc:
-        msg = str(exc).splitlines()[0]
-        key = getattr(exc, "full_key", None)
-        if key and not msg.startswith(f"Key '{key}'"):
-            msg = f"{key}: {msg}"
-        raise AblateError(f"preset {path}: {msg} (valid preset keys: {_keys(PresetConfig)})") from None
+        preset: PresetConfig = cli.parse_config(PresetConfig, [], bases=[OmegaConf.load(path)])
+    except ConfigError as exc:
+        raise ConfigError(f"preset {path}: {exc}") from None
     _check_preset(preset, path)
     return preset
 
@@ -152,71 +141,51 @@ def _check_preset(p: PresetConfig, path: Path) -> None:
     if p.sim is not None:
         sims = sorted(x.stem for x in (config_dir() / "sim").glob("*.yaml"))
         if p.sim not in sims:
-            raise AblateError(f"{where}: sim={p.sim!r} is not a sim preset; valid: {', '.join(sims)} (or null: no sim)")
+            raise ConfigError(f"{where}: sim={p.sim!r} is not a sim preset; valid: {', '.join(sims)} (or null: no sim)")
     if p.trials < 1:
-        raise AblateError(f"{where}: trials={p.trials} must be >= 1")
+        raise ConfigError(f"{where}: trials={p.trials} must be >= 1")
     if p.workers < 1:
-        raise AblateError(f"{where}: workers={p.workers} must be >= 1")
+        raise ConfigError(f"{where}: workers={p.workers} must be >= 1")
     for key in ("fit_timeout_s", "eval_timeout_s"):
         v = getattr(p, key)
         if v is not None and not v > 0:
-            raise AblateError(f"{where}: {key}={v} must be > 0 (or null: no limit)")
+            raise ConfigError(f"{where}: {key}={v} must be > 0 (or null: no limit)")
     known = experiment_files()
     bad = [r for r in p.rows if r not in known]
     if bad:
-        raise AblateError(f"{where}: rows has unknown experiment(s) {bad}; valid: {', '.join(sorted(known))}")
+        raise ConfigError(f"{where}: rows has unknown experiment(s) {bad}; valid: {', '.join(sorted(known))}")
     schedules = sorted(x.stem for x in (config_dir() / "schedule").glob("*.yaml"))
     bad = [s for s in p.schedule if s not in schedules]
     if bad:
-        raise AblateError(f"{where}: schedule has unknown schedule(s) {bad}; valid: {', '.join(schedules)}")
+        raise ConfigError(f"{where}: schedule has unknown schedule(s) {bad}; valid: {', '.join(schedules)}")
     for o in [*p.fit, *(x for v in p.schedule.values() for x in v), *(x for v in p.rows.values() for x in v), *p.eval_overrides]:
         if "=" not in o:
-            raise AblateError(f"{where}: override {o!r} is not key=value")
+            raise ConfigError(f"{where}: override {o!r} is not key=value")
         key = o.split("=", 1)[0].lstrip("+~")
         if key in ("experiment", "seed", "run_dir"):
-            raise AblateError(f"{where}: override {o!r} sets {key}, which ablate sets per run")
+            raise ConfigError(f"{where}: override {o!r} sets {key}, which ablate sets per run")
 
 
 def parse_args(argv: Sequence[str]) -> AblateConfig:
-    for arg in argv:
-        if "=" not in arg:
-            raise AblateError(f"arguments are key=value, got {arg!r} (keys: {_keys(AblateConfig)})")
-    try:
-        cli = OmegaConf.from_dotlist(list(argv))
-        merged = OmegaConf.merge(OmegaConf.structured(AblateConfig), cli)
-        cfg: AblateConfig = OmegaConf.to_object(merged)  # type: ignore[assignment]
-    except OmegaConfBaseException as exc:
-        msg = str(exc).splitlines()[0]
-        key = getattr(exc, "full_key", None)
-        if "missing mandatory value" in msg.lower() and "table" in msg:
-            msg = "table is required"
-        elif key and not msg.startswith(f"Key '{key}'"):
-            msg = f"{key}: {msg}"
-        raise AblateError(f"{msg} (valid keys: {_keys(AblateConfig)}; table: {', '.join(ABLATIONS)})") from None
-    if cfg.table not in ABLATIONS:
-        raise AblateError(f"table={cfg.table!r} is not an ablation table; valid: {', '.join(ABLATIONS)}")
-    if cfg.launch not in LAUNCH:
-        raise AblateError(f"launch={cfg.launch!r}; valid: {', '.join(LAUNCH)}")
-    if cfg.evaluate not in EVALUATE:
-        raise AblateError(f"evaluate={cfg.evaluate!r}; valid: {', '.join(EVALUATE)}")
+    cfg: AblateConfig = cli.parse_config(AblateConfig, argv, passthrough="overrides")
     if not cfg.seeds:
-        raise AblateError("seeds=[] is empty; e.g. seeds=[0,1,2]")
+        raise ConfigError("seeds=[] is empty; e.g. seeds=[0,1,2]")
     if len(set(cfg.seeds)) != len(cfg.seeds) or any(s < 0 for s in cfg.seeds):
-        raise AblateError(f"seeds={cfg.seeds}: distinct non-negative integers")
+        raise ConfigError(f"seeds={cfg.seeds}: distinct non-negative integers")
     for key in ("trials", "workers"):
         v = getattr(cfg, key)
         if v is not None and v < 1:
-            raise AblateError(f"{key}={v} must be >= 1")
+            raise ConfigError(f"{key}={v} must be >= 1")
     table = ABLATIONS[cfg.table]
     if cfg.rows is not None:
         valid = [r.key for r in table.rows] + table.experiments
         bad = [r for r in cfg.rows if r not in valid]
         if bad or not cfg.rows:
-            raise AblateError(f"rows={cfg.rows}: table {cfg.table} has rows {', '.join(r.key for r in table.rows)} "
+            raise ConfigError(f"rows={cfg.rows}: table {cfg.table} has rows {', '.join(r.key for r in table.rows)} "
                               f"(or their experiments {', '.join(table.experiments)})")
     for o in cfg.overrides:
         if "=" not in o:
-            raise AblateError(f"overrides entry {o!r} is not key=value")
+            raise ConfigError(f"overrides entry {o!r} is not key=value")
     return cfg
 
 
@@ -310,10 +279,10 @@ def check_configs(settings: Settings, jobs: Sequence[Job]) -> None:
         try:
             validate(compose_config(overrides))
         except ConfigError as exc:
-            raise AblateError(f"{job.experiment} seed {job.seed}: invalid configuration: {exc}") from None
+            raise ConfigError(f"{job.experiment} seed {job.seed}: invalid configuration: {exc}") from None
         except Exception as exc:  # Hydra / OmegaConf composition errors name the key
             msg = " ".join(str(exc).split())
-            raise AblateError(f"{job.experiment} seed {job.seed}: the fit config does not compose: "
+            raise ConfigError(f"{job.experiment} seed {job.seed}: the fit config does not compose: "
                               f"{type(exc).__name__}: {msg}") from None
 
 
@@ -548,30 +517,21 @@ def write_outputs(settings: Settings, results: dict[str, list[SeedResult]]) -> P
     return out
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if any(a in ("-h", "--help", "help") for a in argv):
-        print(__doc__)
+def _ablate(cfg: AblateConfig) -> int:
+    settings = settings_from(cfg)
+    jobs = jobs_for(cfg)
+    to_launch = [j for j in jobs if cfg.launch == "all" or (cfg.launch == "missing" and not j.finished)]
+    if cfg.dry_run:
+        for j in jobs:
+            action = "train" if j in to_launch else ("collect" if j.finished else "not run (launch=never)")
+            print(f"[ablate] {j.experiment} seed {j.seed}: {action} ({j.run_dir})")
+            if j in to_launch:
+                print("  " + shlex.join(settings.fit_command(j)))
+            if settings.sim and not settings.preset.eval_in_fit:
+                print("  " + shlex.join(settings.eval_command(j)))
         return 0
-    try:
-        cfg = parse_args(argv)
-        settings = settings_from(cfg)
-        jobs = jobs_for(cfg)
-        to_launch = [j for j in jobs if cfg.launch == "all" or (cfg.launch == "missing" and not j.finished)]
-        if cfg.dry_run:
-            for j in jobs:
-                action = "train" if j in to_launch else ("collect" if j.finished else "not run (launch=never)")
-                print(f"[ablate] {j.experiment} seed {j.seed}: {action} ({j.run_dir})")
-                if j in to_launch:
-                    print("  " + shlex.join(settings.fit_command(j)))
-                if settings.sim and not settings.preset.eval_in_fit:
-                    print("  " + shlex.join(settings.eval_command(j)))
-            return 0
-        if to_launch:
-            check_configs(settings, to_launch)
-    except AblateError as exc:
-        print(f"affordvla.ablate: {exc}", file=sys.stderr)
-        return 2
+    if to_launch:
+        check_configs(settings, to_launch)
     runner = Runner(settings)
     try:
         results = runner.run(jobs)
@@ -584,6 +544,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"[ablate] wrote {out / 'table.md'}, {out / 'table.tex'}, {out / 'results.json'}")
     failed = [r for rs in results.values() for r in rs if r.train == "failed" or r.sim == "failed"]
     return 1 if failed else 0
+
+
+COMMAND = cli.Command("ablate", AblateConfig, __doc__, parser=lambda argv: parse_args(argv), passthrough="overrides",
+                      epilog=lambda: "presets (configs/ablate/): " + ", ".join(presets()))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return cli.run(COMMAND, _ablate, argv)
 
 
 if __name__ == "__main__":

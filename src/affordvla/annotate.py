@@ -42,6 +42,8 @@ from typing import Any, Optional, Sequence, TextIO
 
 import numpy as np
 
+from affordvla import cli
+from affordvla.errors import ConfigError
 from affordvla.segmenters import SEGMENTERS, build_segmenter
 from affordvla.segmenters.base import (
     FrameContext,
@@ -68,106 +70,33 @@ DECODE_CHUNK = 256
 _VIEW_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
 
 
-class AnnotateError(ValueError):
-    """A bad argument or an unmet requirement, found before any segmentation work (exit code 2)."""
-
-
-def _opt(default: Any, help: str) -> Any:
-    return field(default=default, metadata={"help": help})
-
-
 @dataclass
 class AnnotateConfig:
     """Arguments of ``python -m affordvla.annotate`` (``key=value`` each; ``null`` = unset)."""
 
-    dataset: str = _opt("", "dataset root (LeRobot codebase v3.0; v2.1 datasets must be converted first)")
-    segmenter: str = _opt("", "segmenter name (SEGMENTERS)")
-    views: Optional[str] = _opt(None, "comma-separated view names, camera keys or view:camera_key pairs "
-                                      "(default: every view of the preset / generic map)")
-    preset: Optional[str] = _opt(None, "camera-view preset (libero); default: camera key -> its last dotted component")
-    mask_root: Optional[str] = _opt(None, "mask root; relative = relative to the dataset root (default affordance_masks)")
-    model_path: Optional[str] = _opt(None, "segmenter=model: local model folder")
-    threshold: Optional[float] = _opt(None, "segmenter threshold (model: probability, default 0.5; "
-                                            "color_prompt: RGB distance, default 40)")
-    label_id: Optional[str] = _opt(None, "segmenter=model, semantic family: class id or label name")
-    device: Optional[str] = _opt(None, "segmenter=model: torch device (default cpu)")
-    overwrite: bool = _opt(False, "redo every mask, even valid existing ones")
-    batch_size: int = _opt(16, "frames per segmenter call")
-    progress: bool = _opt(True, "show a tqdm progress bar (stderr)")
-
-
-# ----------------------------------------------------------------------------------- parsing
-_TRUE, _FALSE = {"true", "1", "yes", "on"}, {"false", "0", "no", "off"}
-
-
-def _convert(key: str, raw: str, typ: Any) -> Any:
-    optional = typing.get_origin(typ) is typing.Union and type(None) in typing.get_args(typ)
-    base = next((a for a in typing.get_args(typ) if a is not type(None)), typ) if optional else typ
-    if optional and raw.strip().lower() in ("null", "none", "~"):
-        return None
-    if base is bool:
-        low = raw.strip().lower()
-        if low in _TRUE:
-            return True
-        if low in _FALSE:
-            return False
-        raise AnnotateError(f"{key}={raw!r}: expected true or false")
-    if base is int:
-        try:
-            return int(raw)
-        except ValueError:
-            raise AnnotateError(f"{key}={raw!r}: expected an integer") from None
-    if base is float:
-        try:
-            return float(raw)
-        except ValueError:
-            raise AnnotateError(f"{key}={raw!r}: expected a number") from None
-    return raw
+    dataset: str = cli.option(help="dataset root (LeRobot codebase v3.0; v2.1 datasets must be converted first)")
+    segmenter: str = cli.option(help="segmenter name", choices=SEGMENTERS.names)
+    views: Optional[str] = cli.option(None, "comma-separated view names, camera keys or view:camera_key pairs "
+                                            "(default: every view of the preset / generic map)")
+    preset: Optional[str] = cli.option(None, "camera-view preset (default: camera key -> its last dotted component)",
+                                       choices=tuple(sorted(PRESETS)))
+    mask_root: Optional[str] = cli.option(None, "mask root; relative = relative to the dataset root (default affordance_masks)")
+    model_path: Optional[str] = cli.option(None, "segmenter=model: local model folder")
+    threshold: Optional[float] = cli.option(None, "segmenter threshold (model: probability, default 0.5; "
+                                                  "color_prompt: RGB distance, default 40)")
+    label_id: Optional[str] = cli.option(None, "segmenter=model, semantic family: class id or label name")
+    device: Optional[str] = cli.option(None, "segmenter=model: torch device (default cpu)")
+    overwrite: bool = cli.option(False, "redo every mask, even valid existing ones")
+    batch_size: int = cli.option(16, "frames per segmenter call")
+    progress: bool = cli.option(True, "show a tqdm progress bar (stderr)")
 
 
 def parse_args(argv: Sequence[str]) -> AnnotateConfig:
-    """``key=value`` arguments -> :class:`AnnotateConfig`; raises :class:`AnnotateError`."""
-    hints = typing.get_type_hints(AnnotateConfig)
-    valid = [f.name for f in dataclasses.fields(AnnotateConfig)]
-    values: dict[str, Any] = {}
-    for arg in argv:
-        key, sep, raw = arg.partition("=")
-        key = key.strip().lstrip("-").lstrip("+")
-        if not sep:
-            raise AnnotateError(f"argument {arg!r} is not key=value; valid keys: {', '.join(valid)}")
-        if key not in hints:
-            raise AnnotateError(f"unknown key {key!r}; valid keys: {', '.join(valid)}")
-        if key in values:
-            raise AnnotateError(f"key {key!r} given twice")
-        values[key] = _convert(key, raw, hints[key])
-    cfg = AnnotateConfig(**values)
-    if not cfg.dataset:
-        raise AnnotateError("dataset=PATH is required")
-    if not cfg.segmenter:
-        raise AnnotateError(f"segmenter=NAME is required; valid choices: {', '.join(SEGMENTERS.names())}")
-    if cfg.segmenter not in SEGMENTERS:
-        raise AnnotateError(f"unknown segmenter {cfg.segmenter!r}; valid choices: {', '.join(SEGMENTERS.names())}")
-    if cfg.preset is not None and cfg.preset not in PRESETS:
-        raise AnnotateError(f"unknown preset {cfg.preset!r}; valid choices: {', '.join(sorted(PRESETS))}")
+    """``key=value`` arguments -> :class:`AnnotateConfig`; raises :class:`ConfigError`."""
+    cfg = cli.parse_config(AnnotateConfig, argv)
     if cfg.batch_size < 1:
-        raise AnnotateError(f"batch_size must be >= 1, got {cfg.batch_size}")
+        raise ConfigError(f"batch_size must be >= 1, got {cfg.batch_size}")
     return cfg
-
-
-def usage() -> str:
-    hints = typing.get_type_hints(AnnotateConfig)
-    lines = [__doc__.strip().split("\n\n")[1], "", "keys:"]
-    for f in dataclasses.fields(AnnotateConfig):
-        hint = hints[f.name]
-        args = [a for a in typing.get_args(hint) if a is not type(None)]
-        typ = f"{args[0].__name__}|null" if args else hint.__name__
-        if f.name in ("dataset", "segmenter"):
-            default = "required"
-        else:
-            default = "null" if f.default is None else str(f.default).lower() if isinstance(f.default, bool) else str(f.default)
-        lines.append(f"  {f.name + '=' + typ:<22} {f.metadata['help']} [{default}]")
-    lines.append(f"segmenters: {', '.join(SEGMENTERS.names())}; presets: {', '.join(sorted(PRESETS))}")
-    return "\n".join(lines)
 
 
 # ------------------------------------------------------------------------------------ views
@@ -177,7 +106,7 @@ def generic_views(camera_keys: Sequence[str]) -> dict[str, str]:
     for key in camera_keys:
         name = key.rsplit(".", 1)[-1]
         if name in out:
-            raise AnnotateError(f"camera keys {out[name]!r} and {key!r} both end in {name!r}; "
+            raise ConfigError(f"camera keys {out[name]!r} and {key!r} both end in {name!r}; "
                                 f"name the views explicitly: views={name}:{out[name]},other:{key}")
         out[name] = key
     return out
@@ -204,21 +133,21 @@ def resolve_views(views: str | None, preset: str | None, camera_keys: Sequence[s
                 hint = ""
                 if not preset and all(k in camera_keys for k in PRESETS["libero"].values()):
                     hint = "; this looks like a LIBERO dataset: add preset=libero"
-                raise AnnotateError(
+                raise ConfigError(
                     f"unknown view {entry!r}; views of {'preset ' + preset if preset else 'this dataset'}: "
                     f"{', '.join(mapping) or 'none'} (or a camera key: {', '.join(camera_keys) or 'none'}, "
                     f"or view:camera_key){hint}"
                 )
             if name in selected:
-                raise AnnotateError(f"view {name!r} given twice")
+                raise ConfigError(f"view {name!r} given twice")
             selected[name] = key
     if not selected:
-        raise AnnotateError(f"no views to annotate; the dataset's camera keys: {', '.join(camera_keys) or 'none'}")
+        raise ConfigError(f"no views to annotate; the dataset's camera keys: {', '.join(camera_keys) or 'none'}")
     for name, key in selected.items():
         if not _VIEW_NAME.match(name):
-            raise AnnotateError(f"view name {name!r} is not a plain folder name (letters, digits, _ . -)")
+            raise ConfigError(f"view name {name!r} is not a plain folder name (letters, digits, _ . -)")
         if key not in camera_keys:
-            raise AnnotateError(f"view {name!r} maps to camera key {key!r}, which the dataset does not have; "
+            raise ConfigError(f"view {name!r} maps to camera key {key!r}, which the dataset does not have; "
                                 f"its camera keys: {', '.join(camera_keys) or 'none'}")
     return selected
 
@@ -311,11 +240,11 @@ def _open_reader(root: Path):
     from affordvla.data.lerobot import DatasetFormatError, LeRobotReader
 
     if not root.exists():
-        raise AnnotateError(f"dataset {str(root)!r} does not exist")
+        raise ConfigError(f"dataset {str(root)!r} does not exist")
     try:
         return LeRobotReader(root)
     except (DatasetFormatError, OSError, ValueError) as exc:
-        raise AnnotateError(f"dataset {str(root)!r} is not a readable LeRobot dataset: {exc}") from exc
+        raise ConfigError(f"dataset {str(root)!r} is not a readable LeRobot dataset: {exc}") from exc
 
 
 def _has_column(reader: Any, name: str) -> bool:
@@ -328,18 +257,18 @@ def _has_column(reader: Any, name: str) -> bool:
 def annotate(cfg: AnnotateConfig, *, out: TextIO | None = None) -> AnnotateSummary:
     """Run the annotation described by ``cfg``; prints the summary table to ``out`` (stdout).
 
-    Raises :class:`AnnotateError` for bad arguments / unmet requirements before any work.
+    Raises :class:`ConfigError` for bad arguments / unmet requirements before any work.
     """
     from affordvla.data.lerobot import add_string_columns
 
     out = sys.stdout if out is None else out
     start = time.perf_counter()
     if cfg.segmenter not in SEGMENTERS:
-        raise AnnotateError(f"unknown segmenter {cfg.segmenter!r}; valid choices: {', '.join(SEGMENTERS.names())}")
+        raise ConfigError(f"unknown segmenter {cfg.segmenter!r}; valid choices: {', '.join(SEGMENTERS.names())}")
     root = Path(cfg.dataset).expanduser()
     reader = _open_reader(root)
     if reader.version != "v3.0":
-        raise AnnotateError(f"dataset {str(root)!r} is codebase {reader.version}; mask columns can only be added to "
+        raise ConfigError(f"dataset {str(root)!r} is codebase {reader.version}; mask columns can only be added to "
                             f"v3.0 datasets: convert it first (lerobot.datasets.v30.convert_dataset_v21_to_v30)")
     views = resolve_views(cfg.views, cfg.preset, reader.camera_keys)
     sizes = {}
@@ -347,12 +276,12 @@ def annotate(cfg: AnnotateConfig, *, out: TextIO | None = None) -> AnnotateSumma
         try:
             sizes[view] = frame_hw(reader.features[key])
         except (KeyError, IndexError, TypeError, ValueError) as exc:
-            raise AnnotateError(f"camera feature {key!r} has no usable shape in meta/info.json: {exc}") from exc
+            raise ConfigError(f"camera feature {key!r} has no usable shape in meta/info.json: {exc}") from exc
     options = {k: getattr(cfg, k) for k in SEGMENTER_OPTION_KEYS if getattr(cfg, k) is not None}
     try:
         segmenter: Segmenter = build_segmenter(cfg.segmenter, **options)
     except (ValueError, FileNotFoundError, OSError, TypeError) as exc:
-        raise AnnotateError(f"segmenter {cfg.segmenter!r}: {exc}") from exc
+        raise ConfigError(f"segmenter {cfg.segmenter!r}: {exc}") from exc
     seg_config = segmenter.config()
     identity = {"segmenter": cfg.segmenter, "segmenter_config": seg_config}
     mask_root, mask_root_record = _resolve_mask_root(root, cfg.mask_root)
@@ -370,7 +299,7 @@ def annotate(cfg: AnnotateConfig, *, out: TextIO | None = None) -> AnnotateSumma
     for view in views:
         marker = _read_json(mask_root / view / MARKER_NAME)
         if marker is not None and marker != identity and not cfg.overwrite:
-            raise AnnotateError(
+            raise ConfigError(
                 f"the masks under {mask_root / view} were made by segmenter {marker.get('segmenter')!r} "
                 f"({marker.get('segmenter_config')}); this run uses {cfg.segmenter!r} ({seg_config}). "
                 f"Pass overwrite=true to redo them, or mask_root=... to keep both"
@@ -395,7 +324,7 @@ def annotate(cfg: AnnotateConfig, *, out: TextIO | None = None) -> AnnotateSumma
                     summary.views[view].empty += int(state)
     missing_rows = [r for r in range(n) if r not in where]
     if missing_rows:
-        raise AnnotateError(f"{len(missing_rows)} rows belong to no episode (first: {missing_rows[:5]}); the episode metadata is inconsistent")
+        raise ConfigError(f"{len(missing_rows)} rows belong to no episode (first: {missing_rows[:5]}); the episode metadata is inconsistent")
 
     def context(view: str, row: int) -> FrameContext:
         episode, f = where[row]
@@ -407,7 +336,7 @@ def annotate(cfg: AnnotateConfig, *, out: TextIO | None = None) -> AnnotateSumma
         segmenter.preflight([context(v, r) for v, per in todo.items() for rows in per.values() for r in rows],
                             [tasks[r] for per in todo.values() for rows in per.values() for r in rows])
     except (ValueError, FileNotFoundError) as exc:
-        raise AnnotateError(f"segmenter {cfg.segmenter!r} cannot annotate this dataset: {exc}") from exc
+        raise ConfigError(f"segmenter {cfg.segmenter!r} cannot annotate this dataset: {exc}") from exc
 
     # Segment and write the masks, episode by episode, in row order.
     marker_text = json.dumps(identity, indent=2, sort_keys=True) + "\n"
@@ -481,24 +410,22 @@ def annotate(cfg: AnnotateConfig, *, out: TextIO | None = None) -> AnnotateSumma
     return summary
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if any(a in ("-h", "--help", "help") for a in argv):
-        print(usage())
-        return 0
+def _annotate(cfg: AnnotateConfig) -> int:
     try:
-        cfg = parse_args(argv)
         annotate(cfg)
-    except AnnotateError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        print("usage: python -m affordvla.annotate dataset=PATH segmenter=NAME [key=value ...]  (--help lists the keys)",
-              file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print("interrupted: the masks written so far are complete files; re-run the same command to resume",
               file=sys.stderr)
         return 130
     return 0
+
+
+COMMAND = cli.Command("annotate", AnnotateConfig, __doc__, parser=parse_args,
+                      epilog=lambda: f"segmenters: {', '.join(SEGMENTERS.names())}; presets: {', '.join(sorted(PRESETS))}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return cli.run(COMMAND, _annotate, argv)
 
 
 if __name__ == "__main__":

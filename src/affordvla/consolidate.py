@@ -8,34 +8,40 @@ beside the folder (what :func:`affordvla.checkpoint.read_checkpoint` makes on th
 
 from __future__ import annotations
 
-import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
+
+from affordvla import cli
+from affordvla.errors import ConfigError
 
 
-def main(argv: list[str] | None = None) -> int:
-    args: dict[str, str] = {}
-    for a in sys.argv[1:] if argv is None else argv:
-        key, eq, value = a.partition("=")
-        if not eq or key not in ("checkpoint", "out"):
-            print(f"affordvla.consolidate: unknown argument {a!r}; usage: checkpoint=DIR [out=FILE]", file=sys.stderr)
-            return 2
-        args[key] = value
-    if "checkpoint" not in args:
-        print("affordvla.consolidate: checkpoint=DIR is required", file=sys.stderr)
-        return 2
+@dataclass
+class ConsolidateConfig:
+    checkpoint: str = cli.option(help="a DeepSpeed checkpoint folder written by affordvla.fit (strategy=deepspeed_*)")
+    out: Optional[str] = cli.option(None, "the file to write (null: <DIR without .ckpt>.consolidated.ckpt beside DIR)")
+
+
+def consolidate_checkpoint(cfg: ConsolidateConfig) -> int:
     from affordvla.checkpoint import consolidated_path, read_checkpoint
     from affordvla.training.strategies import consolidate, is_deepspeed_checkpoint
 
-    folder = Path(args["checkpoint"])
+    folder = Path(cfg.checkpoint)
     if not is_deepspeed_checkpoint(folder):
-        print(f"affordvla.consolidate: {folder} is not a DeepSpeed checkpoint folder "
-              "(expected checkpoint/mp_rank_*_model_states.pt inside)", file=sys.stderr)
-        return 2
-    out = consolidate(folder, Path(args["out"])) if "out" in args else consolidated_path(folder)
+        raise ConfigError(f"checkpoint={cfg.checkpoint!r} is not a DeepSpeed checkpoint folder "
+                          "(expected checkpoint/mp_rank_*_model_states.pt inside)")
+    out = consolidate(folder, Path(cfg.out)) if cfg.out else consolidated_path(folder)
     ckpt = read_checkpoint(out)
     print(f"{out}  (step {ckpt['global_step']}, {len(ckpt['state_dict'])} tensors)")
     return 0
 
 
+COMMAND = cli.Command("consolidate", ConsolidateConfig, __doc__)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return cli.run(COMMAND, consolidate_checkpoint, argv)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

@@ -19,56 +19,29 @@ from __future__ import annotations
 import shutil
 import sys
 import tempfile
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
+
+from affordvla import cli
+from affordvla.errors import InputError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
 @dataclass
 class ConvertConfig:
-    src: str = ""
-    out: str = ""
-    fps: int = 10
-    codec: str = "av1"
-    state_key: str = "state"
-    action_key: str = "action"
-    robot_type: str = "unknown"
-    task: str = ""  # instruction for episodes that carry none
-    overwrite: bool = False
-
-
-class ConvertError(ValueError):
-    pass
-
-
-def parse_args(argv: list[str]) -> ConvertConfig:
-    valid = {f.name: f for f in fields(ConvertConfig)}
-    cfg = ConvertConfig()
-    for arg in argv:
-        if "=" not in arg:
-            raise ConvertError(f"argument {arg!r} is not key=value; valid keys: {', '.join(valid)}")
-        key, value = arg.split("=", 1)
-        if key not in valid:
-            raise ConvertError(f"unknown key {key!r}; valid keys: {', '.join(valid)}")
-        typ = type(getattr(cfg, key))
-        if typ is bool:
-            if value.lower() not in ("true", "false", "1", "0"):
-                raise ConvertError(f"{key}={value!r} must be true or false")
-            setattr(cfg, key, value.lower() in ("true", "1"))
-        else:
-            try:
-                setattr(cfg, key, typ(value))
-            except ValueError:
-                raise ConvertError(f"{key}={value!r} is not a valid {typ.__name__}") from None
-    if not cfg.src or not cfg.out:
-        raise ConvertError("src=DIR and out=DIR are required")
-    if cfg.codec not in ("av1", "h264"):
-        raise ConvertError(f"codec={cfg.codec!r}; valid: av1, h264")
-    return cfg
+    src: str = cli.option(help="folder of episode folders (layout above)")
+    out: str = cli.option(help="the LeRobot v3.0 dataset folder to write")
+    fps: int = cli.option(10, "frames per second of the episodes")
+    codec: str = cli.option("av1", "video codec", choices=("av1", "h264"))
+    state_key: str = cli.option("state", "name of the state array in data.hdf5 / data.npz")
+    action_key: str = cli.option("action", "name of the action array in data.hdf5 / data.npz")
+    robot_type: str = cli.option("unknown", "meta/info.json robot_type")
+    task: str = cli.option("", "instruction for episodes that carry none")
+    overwrite: bool = cli.option(False, "replace an existing out folder")
 
 
 @dataclass
@@ -96,7 +69,7 @@ def _read_arrays(folder: Path, cfg: ConvertConfig) -> tuple[np.ndarray, np.ndarr
         with h5py.File(h5, "r") as f:
             missing = [k for k in (cfg.state_key, cfg.action_key) if k not in f]
             if missing:
-                raise ConvertError(f"{h5}: no datasets {missing} (has {sorted(f.keys())}); set state_key=/action_key=")
+                raise InputError(f"{h5}: no datasets {missing} (has {sorted(f.keys())}); set state_key=/action_key=")
             state, action = np.asarray(f[cfg.state_key]), np.asarray(f[cfg.action_key])
             for k in ("task", "language_instruction"):
                 raw = f[k][()] if k in f else f.attrs.get(k)
@@ -108,7 +81,7 @@ def _read_arrays(folder: Path, cfg: ConvertConfig) -> tuple[np.ndarray, np.ndarr
         with np.load(npz, allow_pickle=False) as f:
             missing = [k for k in (cfg.state_key, cfg.action_key) if k not in f]
             if missing:
-                raise ConvertError(f"{npz}: no arrays {missing} (has {sorted(f.files)}); set state_key=/action_key=")
+                raise InputError(f"{npz}: no arrays {missing} (has {sorted(f.files)}); set state_key=/action_key=")
             state, action = f[cfg.state_key], f[cfg.action_key]
             for k in ("task", "language_instruction"):
                 if k in f:
@@ -116,17 +89,17 @@ def _read_arrays(folder: Path, cfg: ConvertConfig) -> tuple[np.ndarray, np.ndarr
                     break
         source = npz
     else:
-        raise ConvertError(f"{folder}: no data.hdf5 or data.npz")
+        raise InputError(f"{folder}: no data.hdf5 or data.npz")
     for name, arr in (("state", state), ("action", action)):
         if arr.ndim != 2:
-            raise ConvertError(f"{source}: {name} must be [T, D], got shape {arr.shape}")
+            raise InputError(f"{source}: {name} must be [T, D], got shape {arr.shape}")
         bad = np.flatnonzero(~np.isfinite(arr.astype(np.float64)).all(axis=1))
         if len(bad):
-            raise ConvertError(f"{source}: {name} has NaN/inf at steps {bad[:10].tolist()}")
+            raise InputError(f"{source}: {name} has NaN/inf at steps {bad[:10].tolist()}")
     if len(state) != len(action):
-        raise ConvertError(f"{source}: {len(state)} states but {len(action)} actions")
+        raise InputError(f"{source}: {len(state)} states but {len(action)} actions")
     if len(state) == 0:
-        raise ConvertError(f"{source}: the episode is empty")
+        raise InputError(f"{source}: the episode is empty")
     if (folder / "task.txt").is_file():
         task = (folder / "task.txt").read_text().strip()
     return state.astype(np.float32), action.astype(np.float32), task
@@ -136,10 +109,10 @@ def scan(cfg: ConvertConfig) -> list[EpisodeFolder]:
     """Read and check every episode folder; nothing is written."""
     src = Path(cfg.src)
     if not src.is_dir():
-        raise ConvertError(f"src={cfg.src!r} is not a directory")
+        raise InputError(f"src={cfg.src!r} is not a directory")
     folders = sorted(p for p in src.iterdir() if p.is_dir())
     if not folders:
-        raise ConvertError(f"{src}: no episode folders")
+        raise InputError(f"{src}: no episode folders")
     episodes: list[EpisodeFolder] = []
     cameras: list[str] | None = None
     dims: tuple[int, int] | None = None
@@ -147,24 +120,24 @@ def scan(cfg: ConvertConfig) -> list[EpisodeFolder]:
         state, action, task = _read_arrays(folder, cfg)
         task = task or cfg.task
         if not task:
-            raise ConvertError(f"{folder}: no instruction (task.txt, a task dataset, or task=... on the command line)")
+            raise InputError(f"{folder}: no instruction (task.txt, a task dataset, or task=... on the command line)")
         img_root = folder / "images"
         cams = sorted(p.name for p in img_root.iterdir() if p.is_dir()) if img_root.is_dir() else []
         if not cams:
-            raise ConvertError(f"{folder}: no images/<camera>/ folders")
+            raise InputError(f"{folder}: no images/<camera>/ folders")
         if cameras is None:
             cameras = cams
         elif cams != cameras:
-            raise ConvertError(f"{folder}: cameras {cams} differ from the first episode's {cameras}")
+            raise InputError(f"{folder}: cameras {cams} differ from the first episode's {cameras}")
         if dims is None:
             dims = (state.shape[1], action.shape[1])
         elif (state.shape[1], action.shape[1]) != dims:
-            raise ConvertError(f"{folder}: state/action dims {(state.shape[1], action.shape[1])} differ from the first episode's {dims}")
+            raise InputError(f"{folder}: state/action dims {(state.shape[1], action.shape[1])} differ from the first episode's {dims}")
         images = {}
         for cam in cams:
             files = sorted(p for p in (img_root / cam).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
             if len(files) != len(state):
-                raise ConvertError(f"{img_root / cam}: {len(files)} images but {len(state)} steps")
+                raise InputError(f"{img_root / cam}: {len(files)} images but {len(state)} steps")
             images[cam] = files
         episodes.append(EpisodeFolder(folder, state, action, task, images))
     return episodes
@@ -176,7 +149,7 @@ def convert(cfg: ConvertConfig) -> Path:
     episodes = scan(cfg)
     out = Path(cfg.out)
     if out.exists() and not cfg.overwrite:
-        raise ConvertError(f"out={cfg.out!r} exists; pass overwrite=true to replace it")
+        raise InputError(f"out={cfg.out!r} exists; pass overwrite=true to replace it")
     first = episodes[0]
     sizes = {}
     for cam, files in first.images.items():
@@ -201,7 +174,7 @@ def convert(cfg: ConvertConfig) -> Path:
                     with Image.open(files[t]) as im:
                         arr = np.asarray(im.convert("RGB"))
                     if arr.shape[:2] != sizes[cam]:
-                        raise ConvertError(f"{files[t]}: {arr.shape[0]}x{arr.shape[1]} but camera {cam!r} is {sizes[cam][0]}x{sizes[cam][1]}")
+                        raise InputError(f"{files[t]}: {arr.shape[0]}x{arr.shape[1]} but camera {cam!r} is {sizes[cam][0]}x{sizes[cam][1]}")
                     frame[f"observation.images.{cam}"] = arr
                 writer.add_frame(frame)
             writer.save_episode()
@@ -214,17 +187,19 @@ def convert(cfg: ConvertConfig) -> Path:
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    from affordvla.data.lerobot import DatasetFormatError
-
-    try:
-        cfg = parse_args(sys.argv[1:] if argv is None else argv)
-        out = convert(cfg)
-    except (ConvertError, DatasetFormatError) as exc:
-        print(f"affordvla.convert: {exc}", file=sys.stderr)
-        return 2
+def _convert(cfg: ConvertConfig) -> int:
+    if cfg.fps < 1:
+        raise InputError(f"fps={cfg.fps}: must be >= 1")
+    out = convert(cfg)
     print(f"[affordvla] wrote LeRobot v3.0 dataset {out}")
     return 0
+
+
+COMMAND = cli.Command("convert", ConvertConfig, __doc__)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return cli.run(COMMAND, _convert, argv)
 
 
 if __name__ == "__main__":

@@ -43,7 +43,6 @@ same initial states. Config errors exit with code 2 before any model or worker s
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import sys
@@ -53,69 +52,62 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional
 
 import numpy as np
-from omegaconf import MISSING, OmegaConf
-from omegaconf.errors import OmegaConfBaseException
+from omegaconf import OmegaConf
 
+from affordvla import cli
 from affordvla.config.store import config_dir
+from affordvla.errors import ConfigError
 from affordvla.utils.stats import wilson_interval
 from affordvla.utils.io import atomic_write_text
 
 
 @dataclass
 class ProtocolConfig:
-    max_steps: int = 60
-    wait_steps: int = 0
-    execute_steps: Optional[int] = 8
-    rotate_180: bool = False
-    views: Dict[str, str] = field(default_factory=dict)
-    #: suite -> max_steps (suite sims: LIBERO), taking precedence over max_steps
-    max_steps_per_suite: Dict[str, int] = field(default_factory=dict)
-    #: side the sent images are resized to: null (as rendered), an int, or "model" (the
-    #: checkpoint's data.image_size, the size its training images had; as rendered when that is null)
-    image_size: Any = None
-    #: gripper command mapping before the env: none | binarize_01 | binarize_pm1 (affordvla_sim.worker)
-    gripper: str = "none"
+    max_steps: int = cli.option(60, "control steps per episode before it counts as failed")
+    wait_steps: int = cli.option(0, "no-op steps at the start of an episode (objects settle; LIBERO: 10)")
+    execute_steps: Optional[int] = cli.option(8, "actions of each predicted chunk executed before the next query (null: the whole chunk)")
+    rotate_180: bool = cli.option(False, "rotate rendered images by 180 degrees before sending them (LIBERO's cameras)")
+    views: Dict[str, str] = cli.option(help="policy view name -> sim camera name (empty: the task's defaults)", default_factory=dict)
+    max_steps_per_suite: Dict[str, int] = cli.option(
+        help="suite -> max_steps (suite sims: LIBERO), taking precedence over max_steps", default_factory=dict)
+    image_size: Any = cli.option(None, "side the sent images are resized to: null (as rendered), an int, or model "
+                                       "(the checkpoint's data.image_size)")
+    gripper: str = cli.option("none", "gripper command mapping before the env (affordvla_sim.worker)",
+                              choices=("none", "binarize_01", "binarize_pm1"))
+
+
+def _sim_names() -> list[str]:
+    return list(sim_presets())
 
 
 @dataclass
 class EvalConfig:
-    checkpoint: str = MISSING
-    sim: str = "pick_cube"
-    task: str = "pick_cube"
-    #: which venv's python runs the workers (affordvla.sim.workers.SIM_VENVS: sim, libero)
-    venv: str = "sim"
-    spec: Dict[str, Any] = field(default_factory=dict)
+    checkpoint: str = cli.option(help="a .ckpt written by affordvla.fit, an exported policy folder or a DeepSpeed folder")
+    sim: str = cli.option("pick_cube", "sim preset (configs/sim/<sim>.yaml): its task, venv, spec and protocol", choices=_sim_names)
+    task: str = cli.option("pick_cube", "sim task the workers run (set by the sim preset)")
+    venv: str = cli.option("sim", "which venv's python runs the workers (affordvla.sim.workers.SIM_VENVS: sim, libero, maniskill)")
+    spec: Dict[str, Any] = cli.option(help="task spec overrides (spec.KEY=VALUE)", default_factory=dict)
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
-    #: suite sims (LIBERO): a suite, a list of suites, or all; tasks: task ids (null: every task)
-    suite: Any = None
-    tasks: Optional[List[int]] = None
-    #: LIBERO-Plus: categories (a list, a name, or all = the seven), how many tasks of each (null:
-    #: all), and upstream's task_classification.json (null: .cache/liberoplus/task_classification.json
-    #: when it exists, else the built-in name rules; affordvla_sim.tasks.libero_plus)
-    categories: Any = None
-    tasks_per_category: Optional[int] = None
-    classification: Optional[str] = None
-    #: overrides protocol.max_steps and every protocol.max_steps_per_suite entry (smoke runs)
-    max_steps: Optional[int] = None
-    #: "i/n" (0 <= i < n): run only episodes i, i+n, i+2n, ... of the plan; merge the n shards'
-    #: folders with ``python -m affordvla.evaluate merge=[DIR,...] out=DIR``
-    shard: Optional[str] = None
-    #: episodes in all, or per task for suite sims
-    trials: int = 20
-    workers: int = 1
-    seed: int = 1_000_000  # disjoint from the seeds `affordvla.record` uses by default
-    out: Optional[str] = None
-    videos: int = 2
-    overlay_frames: int = 6
-    device: str = "cpu"
-    num_steps: Optional[int] = None
-    episode_timeout_s: float = 300.0
-    max_restarts: int = 2
-    overwrite: bool = False
-
-
-class EvalConfigError(ValueError):
-    pass
+    suite: Any = cli.option(None, "suite sims (LIBERO): a suite, a list of suites, or all")
+    tasks: Optional[List[int]] = cli.option(None, "suite sims: task ids (null: every task)")
+    categories: Any = cli.option(None, "LIBERO-Plus: categories (a list, a name, or all = the seven)")
+    tasks_per_category: Optional[int] = cli.option(None, "LIBERO-Plus: tasks of each category (null: all)")
+    classification: Optional[str] = cli.option(
+        None, "LIBERO-Plus: upstream's task_classification.json (null: .cache/liberoplus/task_classification.json "
+              "when it exists, else the built-in name rules)")
+    max_steps: Optional[int] = cli.option(None, "overrides protocol.max_steps and every protocol.max_steps_per_suite entry (smoke runs)")
+    shard: Optional[str] = cli.option(None, "i/n (0 <= i < n): run only episodes i, i+n, i+2n, ... of the plan (merge with merge=[DIR,...])")
+    trials: int = cli.option(20, "episodes in all, or per task for suite sims")
+    workers: int = cli.option(1, "sim worker processes")
+    seed: int = cli.option(1_000_000, "episode i draws its scene with seed + i (disjoint from affordvla.record's seeds)")
+    out: Optional[str] = cli.option(None, "output folder (null: <checkpoint's run>/eval/<sim>-step<N>)")
+    videos: int = cli.option(2, "rollout videos of the first N episodes")
+    overlay_frames: int = cli.option(6, "frames per overlay image (what the policy saw, with its predicted mask)")
+    device: str = cli.option("cpu", "torch device of the policy server")
+    num_steps: Optional[int] = cli.option(None, "flow-matching integration steps (null: the checkpoint's)")
+    episode_timeout_s: float = cli.option(300.0, "a worker that finishes no episode for this long is restarted")
+    max_restarts: int = cli.option(2, "restarts per worker before its episodes count as lost")
+    overwrite: bool = cli.option(False, "replace an existing out folder's results")
 
 
 def sim_presets() -> dict[str, Path]:
@@ -123,24 +115,12 @@ def sim_presets() -> dict[str, Path]:
 
 
 def compose_eval_config(argv: list[str]):
-    """Schema <- configs/sim/<sim>.yaml <- command line; unknown keys fail naming the valid ones."""
-    for arg in argv:
-        if "=" not in arg:
-            raise EvalConfigError(f"arguments are key=value, got {arg!r}")
-    cli = OmegaConf.from_dotlist(argv)
-    schema = OmegaConf.structured(EvalConfig)
-    sim = cli.get("sim", schema.sim)
+    """Schema <- configs/sim/<sim>.yaml <- command line (a typed DictConfig); raises ConfigError."""
+    sim = next((a.split("=", 1)[1] for a in argv if a.startswith("sim=")), EvalConfig.sim)
     presets = sim_presets()
     if sim not in presets:
-        raise EvalConfigError(f"unknown sim={sim!r}; configs/sim has: {', '.join(presets)}")
-    try:
-        cfg = OmegaConf.merge(schema, OmegaConf.load(presets[sim]), cli)
-        OmegaConf.to_container(cfg, throw_on_missing=True)
-    except OmegaConfBaseException as exc:
-        msg = str(exc).splitlines()[0]
-        keys = ", ".join(f.name for f in dataclasses.fields(EvalConfig))
-        raise EvalConfigError(f"{msg} (valid keys: {keys}; protocol.* {', '.join(f.name for f in dataclasses.fields(ProtocolConfig))})") from None
-    return cfg
+        raise ConfigError(f"sim={sim!r} is not a valid choice; valid choices: {', '.join(presets)} (configs/sim/)")
+    return cli.parse_config(EvalConfig, argv, bases=[OmegaConf.load(presets[sim])], as_object=False)
 
 
 def suite_plan(cfg) -> list[tuple[str, list[int], int]] | None:
@@ -149,11 +129,11 @@ def suite_plan(cfg) -> list[tuple[str, list[int], int]] | None:
     if cfg.task == "libero_plus":
         return None
     if cfg.categories is not None or cfg.tasks_per_category is not None or cfg.classification is not None:
-        raise EvalConfigError(f"categories=, tasks_per_category= and classification= are for sim=libero_plus; "
+        raise ConfigError(f"categories=, tasks_per_category= and classification= are for sim=libero_plus; "
                               f"task {cfg.task!r} has none")
     if cfg.task != "libero":
         if cfg.suite is not None or cfg.tasks is not None:
-            raise EvalConfigError(f"suite= and tasks= are for suite sims (sim=libero); task {cfg.task!r} has none")
+            raise ConfigError(f"suite= and tasks= are for suite sims (sim=libero); task {cfg.task!r} has none")
         return None
     from affordvla_sim.tasks.libero import INIT_STATES_PER_TASK, SUITES, resolve_suites
 
@@ -163,18 +143,18 @@ def suite_plan(cfg) -> list[tuple[str, list[int], int]] | None:
     try:
         suites = resolve_suites(suite)
     except ValueError as exc:
-        raise EvalConfigError(str(exc)) from None
+        raise ConfigError(str(exc)) from None
     if cfg.trials > INIT_STATES_PER_TASK:
-        raise EvalConfigError(f"trials={cfg.trials}: LIBERO has {INIT_STATES_PER_TASK} fixed init states per task")
+        raise ConfigError(f"trials={cfg.trials}: LIBERO has {INIT_STATES_PER_TASK} fixed init states per task")
     per_suite = dict(cfg.protocol.max_steps_per_suite)
     plan = []
     for s in suites:
         tasks = list(range(SUITES[s])) if cfg.tasks is None else [int(t) for t in cfg.tasks]
         bad = [t for t in tasks if not 0 <= t < SUITES[s]]
         if bad or not tasks:
-            raise EvalConfigError(f"tasks={list(cfg.tasks or [])}: {s} has tasks 0..{SUITES[s] - 1}")
+            raise ConfigError(f"tasks={list(cfg.tasks or [])}: {s} has tasks 0..{SUITES[s] - 1}")
         if cfg.max_steps is None and s not in per_suite:
-            raise EvalConfigError(f"protocol.max_steps_per_suite has no entry for {s} (has {sorted(per_suite)}); "
+            raise ConfigError(f"protocol.max_steps_per_suite has no entry for {s} (has {sorted(per_suite)}); "
                                   f"set protocol.max_steps_per_suite.{s}=N or max_steps=N")
         plan.append((s, tasks, int(cfg.max_steps if cfg.max_steps is not None else per_suite[s])))
     return plan
@@ -191,10 +171,10 @@ def plus_plan(cfg) -> dict[str, Any] | None:
     from affordvla_sim.tasks.libero_plus import CATEGORIES, SUITES
 
     if cfg.tasks is not None:
-        raise EvalConfigError("sim=libero_plus selects tasks by category: categories=[...] tasks_per_category=N "
+        raise ConfigError("sim=libero_plus selects tasks by category: categories=[...] tasks_per_category=N "
                               "(tasks= is for sim=libero)")
     if cfg.trials != 1:
-        raise EvalConfigError(f"trials={cfg.trials}: LIBERO-Plus runs every task once (its protocol; layout tasks "
+        raise ConfigError(f"trials={cfg.trials}: LIBERO-Plus runs every task once (its protocol; layout tasks "
                               "have a single init state)")
     suite = _listify(cfg.suite) if cfg.suite is not None else "all"
     names = [suite] if isinstance(suite, str) else list(suite)
@@ -202,7 +182,7 @@ def plus_plan(cfg) -> dict[str, Any] | None:
     for n in names:
         for s in (SUITES if n == "all" else (n,)):
             if s not in SUITES:
-                raise EvalConfigError(f"unknown LIBERO-Plus suite {s!r}; suites: {', '.join(SUITES)} (or all)")
+                raise ConfigError(f"unknown LIBERO-Plus suite {s!r}; suites: {', '.join(SUITES)} (or all)")
             if s not in suites:
                 suites.append(s)
     cats = _listify(cfg.categories) if cfg.categories is not None else "all"
@@ -211,16 +191,16 @@ def plus_plan(cfg) -> dict[str, Any] | None:
     for n in names:
         for c in (CATEGORIES if n == "all" else (n,)):
             if c not in CATEGORIES:
-                raise EvalConfigError(f"unknown LIBERO-Plus category {c!r}; categories: {', '.join(CATEGORIES)} (or all)")
+                raise ConfigError(f"unknown LIBERO-Plus category {c!r}; categories: {', '.join(CATEGORIES)} (or all)")
             if c not in categories:
                 categories.append(c)
     if cfg.tasks_per_category is not None and cfg.tasks_per_category < 1:
-        raise EvalConfigError(f"tasks_per_category={cfg.tasks_per_category}: need at least 1 (null: every task)")
+        raise ConfigError(f"tasks_per_category={cfg.tasks_per_category}: need at least 1 (null: every task)")
     per_suite = dict(cfg.protocol.max_steps_per_suite)
     steps = {}
     for s in suites:
         if cfg.max_steps is None and s not in per_suite:
-            raise EvalConfigError(f"protocol.max_steps_per_suite has no entry for {s}; set it or max_steps=N")
+            raise ConfigError(f"protocol.max_steps_per_suite has no entry for {s}; set it or max_steps=N")
         steps[s] = int(cfg.max_steps if cfg.max_steps is not None else per_suite[s])
     return {"suites": suites, "categories": categories, "max_steps": steps}
 
@@ -243,9 +223,9 @@ def parse_shard(shard: str | None) -> tuple[int, int] | None:
     try:
         i, n = (int(x) for x in str(shard).split("/"))
     except ValueError:
-        raise EvalConfigError(f"shard={shard!r}: expected i/n, e.g. shard=0/4 (shards 0..n-1)") from None
+        raise ConfigError(f"shard={shard!r}: expected i/n, e.g. shard=0/4 (shards 0..n-1)") from None
     if n < 1 or not 0 <= i < n:
-        raise EvalConfigError(f"shard={shard!r}: need 0 <= i < n")
+        raise ConfigError(f"shard={shard!r}: need 0 <= i < n")
     return i, n
 
 
@@ -261,47 +241,47 @@ def validate(cfg, policy_cfg=None) -> None:
     from affordvla_sim.worker import GRIPPER_MAPS
 
     if cfg.trials < 1:
-        raise EvalConfigError(f"trials={cfg.trials}: need at least 1 episode")
+        raise ConfigError(f"trials={cfg.trials}: need at least 1 episode")
     if cfg.workers < 1:
-        raise EvalConfigError(f"workers={cfg.workers}: need at least 1 worker")
+        raise ConfigError(f"workers={cfg.workers}: need at least 1 worker")
     if cfg.venv not in SIM_VENVS:
-        raise EvalConfigError(f"venv={cfg.venv!r}; known sim venvs: {', '.join(SIM_VENVS)}")
+        raise ConfigError(f"venv={cfg.venv!r}; known sim venvs: {', '.join(SIM_VENVS)}")
     if cfg.max_steps is not None and cfg.max_steps < 1:
-        raise EvalConfigError(f"max_steps={cfg.max_steps}: need at least 1")
+        raise ConfigError(f"max_steps={cfg.max_steps}: need at least 1")
     p = cfg.protocol
     if p.max_steps < 1 or p.wait_steps < 0 or (p.execute_steps is not None and p.execute_steps < 1):
-        raise EvalConfigError(f"protocol: max_steps>=1, wait_steps>=0, execute_steps>=1 or null; got {OmegaConf.to_container(p)}")
+        raise ConfigError(f"protocol: max_steps>=1, wait_steps>=0, execute_steps>=1 or null; got {OmegaConf.to_container(p)}")
     if p.gripper not in GRIPPER_MAPS:
-        raise EvalConfigError(f"protocol.gripper={p.gripper!r}; options: {', '.join(GRIPPER_MAPS)}")
+        raise ConfigError(f"protocol.gripper={p.gripper!r}; options: {', '.join(GRIPPER_MAPS)}")
     if not (p.image_size is None or p.image_size == "model" or (isinstance(p.image_size, int) and p.image_size >= 8)):
-        raise EvalConfigError(f"protocol.image_size={p.image_size!r}: null, \"model\" or a side >= 8 pixels")
+        raise ConfigError(f"protocol.image_size={p.image_size!r}: null, \"model\" or a side >= 8 pixels")
     bad = {k: v for k, v in p.max_steps_per_suite.items() if v < 1}
     if bad:
-        raise EvalConfigError(f"protocol.max_steps_per_suite: values must be >= 1, got {bad}")
+        raise ConfigError(f"protocol.max_steps_per_suite: values must be >= 1, got {bad}")
     suite_plan(cfg)
     plus_plan(cfg)
     parse_shard(cfg.shard)
     try:
         spec = make_spec(cfg.task, OmegaConf.to_container(cfg.spec))
     except ValueError as exc:
-        raise EvalConfigError(str(exc)) from None
+        raise ConfigError(str(exc)) from None
     cams = set(spec.cameras)
     bad = {k: v for k, v in p.views.items() if v not in cams}
     if bad:
-        raise EvalConfigError(f"protocol.views maps to cameras {bad} the task does not render; it has {sorted(cams)}")
+        raise ConfigError(f"protocol.views maps to cameras {bad} the task does not render; it has {sorted(cams)}")
     if policy_cfg is not None:
         views = list(policy_cfg.data.views)
         if sorted(p.views) != sorted(views):
-            raise EvalConfigError(f"protocol.views has {sorted(p.views)}; the checkpoint's policy uses views {views} "
+            raise ConfigError(f"protocol.views has {sorted(p.views)}; the checkpoint's policy uses views {views} "
                                   "(set protocol.views.<view>=<camera> for each)")
         ah = policy_cfg.action_head
         if p.execute_steps is not None and p.execute_steps > ah.chunk_size:
-            raise EvalConfigError(f"protocol.execute_steps={p.execute_steps} exceeds the policy's chunk_size={ah.chunk_size}")
+            raise ConfigError(f"protocol.execute_steps={p.execute_steps} exceeds the policy's chunk_size={ah.chunk_size}")
         from affordvla_sim.tasks import TASKS
 
         task_cls = TASKS[cfg.task][1]
         if ah.action_dim != task_cls.action_dim or ah.state_dim != task_cls.state_dim:
-            raise EvalConfigError(f"the policy has state_dim={ah.state_dim}, action_dim={ah.action_dim}; task "
+            raise ConfigError(f"the policy has state_dim={ah.state_dim}, action_dim={ah.action_dim}; task "
                                   f"{cfg.task!r} has {task_cls.state_dim} and {task_cls.action_dim}")
 
 
@@ -513,7 +493,7 @@ def plus_catalogue(python: Path, classification: str | None) -> dict[str, Any]:
             f"sys.exit(main(['catalogue'{', ' + repr(str(path)) if path else ''}]))")
     proc = subprocess.run([str(python), "-c", code], env=sim_env(), capture_output=True, text=True, timeout=300)
     if proc.returncode != 0:
-        raise EvalConfigError(f"LIBERO-Plus task list failed ({python}): {proc.stderr.strip()[-1500:]} "
+        raise ConfigError(f"LIBERO-Plus task list failed ({python}): {proc.stderr.strip()[-1500:]} "
                               "(run `bash tools/setup_libero_venv.sh`)")
     return json.loads(proc.stdout)
 
@@ -586,7 +566,7 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
     t_start = time.perf_counter()
     ckpt_path = Path(cfg.checkpoint)
     if not is_checkpoint(ckpt_path):  # a file, a DeepSpeed folder or an exported policy folder
-        raise EvalConfigError(f"checkpoint={cfg.checkpoint!r} is not a checkpoint (a .ckpt file, a DeepSpeed checkpoint "
+        raise ConfigError(f"checkpoint={cfg.checkpoint!r} is not a checkpoint (a .ckpt file, a DeepSpeed checkpoint "
                               "folder or a folder from affordvla.export)" if ckpt_path.exists() else f"checkpoint={cfg.checkpoint!r} does not exist")
     python = sim_python(cfg.venv)  # a missing venv fails before the checkpoint is read
     policy_cfg, step = checkpoint_summary(ckpt_path)
@@ -606,7 +586,7 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
         name = f"{name}-shard{shard[0]}of{shard[1]}"
     out = Path(cfg.out) if cfg.out else ckpt_path.parent.parent / "eval" / f"{name}-step{step}"
     if (out / "results.json").exists() and not cfg.overwrite:
-        raise EvalConfigError(f"{out}/results.json exists; pass overwrite=true or another out=")
+        raise ConfigError(f"{out}/results.json exists; pass overwrite=true or another out=")
     if cfg.overwrite and (out / "episodes").exists():
         import shutil
 
@@ -658,7 +638,7 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
     if shard is not None:
         episodes = episodes[shard[0]::shard[1]]
         if not episodes:
-            raise EvalConfigError(f"shard={cfg.shard}: the plan has {len(all_episodes)} episodes, none for this shard")
+            raise ConfigError(f"shard={cfg.shard}: the plan has {len(all_episodes)} episodes, none for this shard")
     server = server_from_checkpoint(ckpt_path, device=cfg.device, num_steps=cfg.num_steps, seed=int(cfg.seed))
     t_policy = time.perf_counter()
     server.start()
@@ -746,10 +726,6 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
 
 
 # ---- merging shards ---------------------------------------------------------------------------
-class MergeError(ValueError):
-    pass
-
-
 #: what every shard of one evaluation must share (besides the plan)
 MERGE_KEYS = ("checkpoint", "global_step", "sim", "task", "venv", "protocol", "spec")
 
@@ -761,7 +737,7 @@ def _shard_dirs(patterns: list[str]) -> list[Path]:
     for pat in patterns:
         hits = sorted(glob.glob(str(pat))) if any(ch in str(pat) for ch in "*?[") else [str(pat)]
         if not hits:
-            raise MergeError(f"merge: {pat!r} matches nothing")
+            raise ConfigError(f"merge: {pat!r} matches nothing")
         for h in hits:
             p = Path(h)
             if p.name == "results.json":
@@ -774,28 +750,28 @@ def _shard_dirs(patterns: list[str]) -> list[Path]:
 def merge_results(patterns: list[str], out: str | Path, overwrite: bool = False) -> dict[str, Any]:
     """Combine the results.json of the shards of one evaluation into one, as a single run gives it.
 
-    Refused (MergeError) when a folder has no shard results, the shards disagree on the checkpoint,
+    Refused (ConfigError) when a folder has no shard results, the shards disagree on the checkpoint,
     sim, protocol, spec or plan, or an episode of the plan is in no shard or in two."""
     dirs = _shard_dirs(patterns)
     if not dirs:
-        raise MergeError("merge: no shard folders given")
+        raise ConfigError("merge: no shard folders given")
     out = Path(out)
     if (out / "results.json").exists() and not overwrite:
-        raise MergeError(f"{out}/results.json exists; pass overwrite=true or another out=")
+        raise ConfigError(f"{out}/results.json exists; pass overwrite=true or another out=")
     reports = []
     for d in dirs:
         f = d / "results.json"
         if not f.is_file():
-            raise MergeError(f"merge: {f} does not exist")
+            raise ConfigError(f"merge: {f} does not exist")
         r = json.loads(f.read_text())
         if "shard" not in r:
-            raise MergeError(f"merge: {f} is not a shard's result (run with shard=i/n)")
+            raise ConfigError(f"merge: {f} is not a shard's result (run with shard=i/n)")
         reports.append((d, r))
     d0, ref = reports[0]
     for d, r in reports[1:]:
         for key in (*MERGE_KEYS, "plan"):
             if json.dumps(r.get(key), sort_keys=True) != json.dumps(ref.get(key), sort_keys=True):
-                raise MergeError(f"merge: shards disagree on {key}: {d0} has {json.dumps(ref.get(key))[:300]}, "
+                raise ConfigError(f"merge: shards disagree on {key}: {d0} has {json.dumps(ref.get(key))[:300]}, "
                                  f"{d} has {json.dumps(r.get(key))[:300]}")
     total = int(ref["plan"]["episodes_total"])
     owner: dict[int, Path] = {}
@@ -806,7 +782,7 @@ def merge_results(patterns: list[str], out: str | Path, overwrite: bool = False)
         for e in sh["episodes"]:
             i = int(e["id"])
             if i in owner:
-                raise MergeError(f"merge: episode {i} is in two shards: {owner[i]} and {d} (shard {sh['spec']})")
+                raise ConfigError(f"merge: episode {i} is in two shards: {owner[i]} and {d} (shard {sh['spec']})")
             owner[i] = d
             episodes[i] = e
         results.update({int(k): v for k, v in sh["episode_results"].items()})
@@ -819,11 +795,11 @@ def merge_results(patterns: list[str], out: str | Path, overwrite: bool = False)
             n = counts[0]
             want = [f"{i}/{n}" for i in range(n) if f"{i}/{n}" not in have]
             hint = f"; missing shards: {', '.join(want)}" if want else ""
-        raise MergeError(f"merge: {len(missing)} of the plan's {total} episodes are in no shard "
+        raise ConfigError(f"merge: {len(missing)} of the plan's {total} episodes are in no shard "
                          f"(e.g. ids {missing[:10]}); shards given: {', '.join(have)}{hint}")
     ordered = [episodes[i] for i in range(total)]
     if plan_digest(ordered) != ref["plan"]["sha256"]:
-        raise MergeError("merge: the shards' episodes do not make up the plan they name (sha256 differs)")
+        raise ConfigError("merge: the shards' episodes do not make up the plan they name (sha256 differs)")
     summary = summarise(results, list(range(total)))
     report = {k: v for k, v in ref.items() if k not in ("shard", "media", "worker_failures", "out")}
     for key in ("per_suite", "suite_average", "per_category", "not_run", "libero", "libero_plus"):
@@ -853,40 +829,48 @@ def merge_results(patterns: list[str], out: str | Path, overwrite: bool = False)
     return report
 
 
-def merge_main(argv: list[str]) -> int:
-    """``merge=[DIR,...]`` (or a glob) ``out=DIR`` [``overwrite=true``]."""
-    try:
-        cli = OmegaConf.from_dotlist(argv)
-        unknown = sorted(set(cli.keys()) - {"merge", "out", "overwrite"})
-        if unknown:
-            raise MergeError(f"merge takes merge=[DIR,...] out=DIR overwrite=BOOL; unknown keys {unknown}")
-        if not cli.get("out"):
-            raise MergeError("merge needs out=DIR")
-        pats = _listify(cli.merge)
-        pats = [pats] if isinstance(pats, str) else [str(p) for p in pats]
-        report = merge_results(pats, cli.out, bool(cli.get("overwrite", False)))
-    except (MergeError, OmegaConfBaseException) as exc:
-        print(f"affordvla.evaluate: {exc}", file=sys.stderr)
-        return 2
+@dataclass
+class MergeConfig:
+    merge: Any = cli.option(help="the shards' folders (or results.json files): a list [DIR,...] or a glob 'eval/x-shard*'")
+    out: str = cli.option(help="folder of the merged results.json / results.md")
+    overwrite: bool = cli.option(False, "replace an existing out/results.json")
+
+
+def _merge(cfg: MergeConfig) -> int:
+    pats = [str(p) for p in cli.as_list(cfg.merge)]
+    report = merge_results(pats, cfg.out, cfg.overwrite)
     print((Path(report["out"]) / "results.md").read_text())
     print(f"[affordvla] merged {len(report['merged_from'])} shards into {report['out']}/results.json")
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if any(a.startswith("merge=") for a in argv):
-        return merge_main(argv)
+def _evaluate(cfg) -> int:
     try:
-        cfg = compose_eval_config(argv)
         validate(cfg)
         report = evaluate(cfg)
-    except (EvalConfigError, FileNotFoundError) as exc:
-        print(f"affordvla.evaluate: {exc}", file=sys.stderr)
-        return 2
+    except FileNotFoundError as exc:
+        raise ConfigError(str(exc)) from None
     print((Path(report["out"]) / "results.md").read_text())
     print(f"[affordvla] evaluation written to {report['out']}/results.json")
     return 0 if report["episodes"] > 0 else 1
+
+
+def _epilog() -> str:
+    lines = ["merging shards: python -m affordvla.evaluate merge=[DIR,...] out=DIR [overwrite=false]",
+             *(f"  {k.key:<10} {k.type:<6} = {k.default}  {k.help}" for k in cli.keys(MergeConfig)),
+             "", "sim presets (configs/sim/): " + ", ".join(sim_presets())]
+    return "\n".join(lines)
+
+
+COMMAND = cli.Command("evaluate", EvalConfig, __doc__, parser=compose_eval_config, epilog=_epilog)
+MERGE_COMMAND = cli.Command("evaluate", MergeConfig, __doc__)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if any(a.startswith("merge=") for a in argv):
+        return cli.run(MERGE_COMMAND, _merge, argv)
+    return cli.run(COMMAND, _evaluate, argv)
 
 
 if __name__ == "__main__":

@@ -8,33 +8,37 @@ take the folder wherever they take a checkpoint. PATH: a ``.ckpt`` file or a Dee
 
 from __future__ import annotations
 
-import sys
+from dataclasses import dataclass
 from pathlib import Path
 
+from affordvla import cli
+from affordvla.errors import ConfigError
 
-def main(argv: list[str] | None = None) -> int:
-    args: dict[str, str] = {}
-    for a in sys.argv[1:] if argv is None else argv:
-        key, eq, value = a.partition("=")
-        if not eq or key not in ("checkpoint", "out"):
-            print(f"affordvla.export: unknown argument {a!r}; usage: checkpoint=PATH out=DIR", file=sys.stderr)
-            return 2
-        args[key] = value
-    missing = [k for k in ("checkpoint", "out") if k not in args]
-    if missing:
-        print(f"affordvla.export: {' and '.join(k + '=' for k in missing)} required; usage: checkpoint=PATH out=DIR", file=sys.stderr)
-        return 2
-    if not Path(args["checkpoint"]).exists():
-        print(f"affordvla.export: checkpoint {args['checkpoint']!r} does not exist", file=sys.stderr)
-        return 2
+
+@dataclass
+class ExportConfig:
+    checkpoint: str = cli.option(help="a .ckpt written by affordvla.fit, or a DeepSpeed checkpoint folder")
+    out: str = cli.option(help="the policy folder to write (model.safetensors + affordvla.json)")
+
+
+def export(cfg: ExportConfig) -> int:
+    if not Path(cfg.checkpoint).exists():
+        raise ConfigError(f"checkpoint={cfg.checkpoint!r} does not exist (a .ckpt written by affordvla.fit)")
     from affordvla.checkpoint import export_policy, load_policy
 
-    out = export_policy(args["checkpoint"], args["out"])
-    policy, cfg = load_policy(out)  # the folder must load back
+    out = export_policy(cfg.checkpoint, cfg.out)
+    policy, loaded = load_policy(out)  # the folder must load back
     n = sum(p.numel() for p in policy.parameters())
-    print(f"{out}  ({cfg.name}, {n / 1e6:.2f}M parameters)")
+    print(f"{out}  ({loaded.name}, {n / 1e6:.2f}M parameters)")
     return 0
 
 
+COMMAND = cli.Command("export", ExportConfig, __doc__)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return cli.run(COMMAND, export, argv)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

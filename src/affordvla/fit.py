@@ -18,8 +18,11 @@ from typing import Sequence
 
 from omegaconf import DictConfig, OmegaConf
 
+from affordvla import cli
+from affordvla.config.schema import FitConfig
 from affordvla.config.store import config_dir, register_configs
-from affordvla.config.validate import ConfigError, validate
+from affordvla.config.validate import validate
+from affordvla.errors import ConfigError, InputError
 from affordvla.utils.io import atomic_write_text
 
 log = logging.getLogger("affordvla")
@@ -259,7 +262,7 @@ def _record_dataset(cfg: DictConfig, run_dir: Path) -> None:
     """``record.enabled``: record or reuse the sim task's dataset, and train on it."""
     import time
 
-    from affordvla.record import RecordError, ensure_dataset
+    from affordvla.record import ensure_dataset
     from affordvla.training.progress import record_phase
 
     if cfg.data.name != "lerobot" or len(cfg.data.sources) != 1:
@@ -278,7 +281,7 @@ def _record_dataset(cfg: DictConfig, run_dir: Path) -> None:
 
     try:
         root = ensure_dataset(rec, log=say)
-    except RecordError as exc:
+    except ConfigError as exc:
         raise ConfigError(f"record: {exc}") from None
     run_dir.mkdir(parents=True, exist_ok=True)
     meta_path = Path(root) / "meta" / "affordvla_record.json"
@@ -333,6 +336,80 @@ def _write_report(cfg: DictConfig, run_dir: Path, module, datamodule, metrics: d
     return path
 
 
+def compose_checked(argv: Sequence[str]) -> DictConfig:
+    """The composed fit config for command-line overrides, Hydra's errors as :class:`ConfigError`
+    (exit 2) naming the key and the valid keys or options. Hydra's own flags (``-m``, ``--cfg``) and
+    ``hydra.*`` keys are left to Hydra."""
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    overrides = [a for a in argv if not a.startswith("-") and not a.lstrip("+~").startswith("hydra.")]
+    try:
+        return compose_config(overrides)
+    except (HydraException, OmegaConfBaseException) as exc:
+        raise ConfigError(_hydra_message(exc)) from None
+
+
+def _hydra_message(exc: BaseException) -> str:
+    """Hydra's composition error in one paragraph: an unknown key as the shared runner words it
+    (did-you-mean, the valid keys of its section), a bad value with the converter's reason, a bad
+    group option with Hydra's list of the available ones."""
+    import re
+
+    msg = str(exc)
+    cause = str(exc.__cause__ or "").strip().splitlines()
+    m = re.search(r"Could not override '([^']+)'", msg)
+    if m:
+        key = m.group(1).lstrip("+~")
+        if not any(k.key == key or k.key.endswith(".KEY") and key.startswith(k.key[:-3]) for k in cli.keys(FitConfig)):
+            return cli.unknown_key_message(FitConfig, key)
+    m = re.search(r"Error merging override (\S+)", msg)
+    if m and cause:
+        return f"{m.group(1)}: {cause[0]}"
+    msg = msg.split("Config search path:")[0]
+    lines = [ln.strip() for ln in msg.strip().splitlines() if ln.strip() and not ln.startswith("See https://hydra.cc")]
+    return " ".join(lines) + (f" ({cause[0]})" if cause and cause[0] not in msg else "")
+
+
+def _groups_help() -> str:
+    from affordvla.config.store import experiment_files
+
+    groups = sorted(p for p in config_dir().iterdir() if p.is_dir() and p.name != "ablate")
+    lines = ["config groups (group=option; fit.yaml's defaults in configs/fit.yaml):"]
+    for g in groups:
+        lines.append(f"  {g.name:<16} " + ", ".join(sorted(x.stem for x in g.glob("*.yaml"))))
+    import textwrap
+
+    lines += textwrap.wrap(", ".join(sorted(experiment_files())), 110, initial_indent=f"  {'experiment':<16} ",
+                           subsequent_indent=" " * 19)
+    lines.append("Hydra's flags pass through (-m/--multirun, --cfg job, hydra.run.dir=...).")
+    return "\n".join(lines)
+
+
+def _fit_body(argv: Sequence[str] | None):
+    def body(_cfg: DictConfig) -> int:
+        if argv is not None:
+            sys.argv = [sys.argv[0], *argv]
+        _hydra_main()
+        return 0
+
+    return body
+
+
+def fit_command(name: str, doc: str | None) -> cli.Command:
+    """fit's and validate's command: the FitConfig schema, Hydra's composition as the parser."""
+    return cli.Command(name, FitConfig, doc or "", parser=compose_checked, epilog=_groups_help)
+
+
+COMMAND = fit_command("fit", __doc__)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+    return cli.run(COMMAND, _fit_body(None if argv is None else list(argv)), argv)
+
+
 def _hydra_main() -> None:
     import hydra
 
@@ -342,15 +419,10 @@ def _hydra_main() -> None:
     def main(cfg: DictConfig) -> None:
         from hydra.core.hydra_config import HydraConfig
 
-        from affordvla.data.lerobot import DatasetFormatError
-
         try:
             result = run(cfg, Path(HydraConfig.get().runtime.output_dir))
-        except ConfigError as exc:
-            print(f"affordvla.fit: invalid configuration: {exc}", file=sys.stderr)
-            sys.exit(2)
-        except DatasetFormatError as exc:
-            print(f"affordvla.fit: invalid data: {exc}", file=sys.stderr)
+        except InputError as exc:
+            print(f"affordvla.fit: {exc}", file=sys.stderr)
             sys.exit(2)
         if result.get("dry_run") is not None:
             print(f"[affordvla] dry run written to {result['run_dir']}/dry_run.json")
@@ -364,6 +436,4 @@ def _hydra_main() -> None:
 
 
 if __name__ == "__main__":
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
-    _hydra_main()
+    sys.exit(main())

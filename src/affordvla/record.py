@@ -45,6 +45,11 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 
 import numpy as np
 
+from omegaconf import OmegaConf
+
+from affordvla import cli
+from affordvla.config.schema import RecordConfig
+from affordvla.errors import ConfigError
 from affordvla.utils.stats import wilson_interval
 from affordvla.utils.io import atomic_write_text
 
@@ -59,137 +64,25 @@ STATE_NAMES = ["eef_x", "eef_y", "eef_z", "eef_axis_angle_x", "eef_axis_angle_y"
 ACTION_NAMES = ["d_x", "d_y", "d_z", "d_roll", "d_pitch", "d_yaw", "gripper"]
 
 
-class RecordError(ValueError):
-    """A bad argument, found before any worker starts (exit code 2). A ValueError like
-    :class:`affordvla.config.validate.ConfigError` (not a subclass: that module imports torch and
-    Lightning, and a config error here is reported in well under a second)."""
-
-
 class RecordFailure(RuntimeError):
     """The recording ran but produced no usable dataset (exit code 1)."""
 
 
-def _opt(default: Any, help: str) -> Any:
-    return field(default=default, metadata={"help": help})
-
-
-@dataclass
-class RecordConfig:
-    """Arguments of ``python -m affordvla.record`` (``key=value`` each; ``spec.KEY=VALUE`` for the task spec)."""
-
-    task: str = _opt("pick_cube", "sim task (affordvla_sim.tasks.task_names())")
-    episodes: int = _opt(50, "expert episodes to run (ids 0..N-1)")
-    out: str = _opt("", "dataset folder (default <project root>/data/<task>)")
-    workers: int = _opt(1, "simulator worker processes")
-    seed: int = _opt(0, "episode i draws its scene with seed + i")
-    expert_noise: float = _opt(0.0, "std of Gaussian noise on the executed translation (the clean expert action is recorded: DART-style recovery data)")
-    steps_after_success: int = _opt(3, "frames recorded after the success predicate first holds")
-    keep_failed: bool = _opt(False, "keep failed expert episodes in the dataset (they are counted either way)")
-    overwrite: bool = _opt(False, "replace an existing dataset at out whose fingerprint differs")
-    fps: Optional[int] = _opt(None, "dataset fps (default and only valid value: the task's control_freq, 10)")
-    codec: str = _opt("av1", "video codec: av1 or h264")
-    episode_timeout_s: float = _opt(300.0, "a worker that finishes no episode for this long is restarted")
-    progress: bool = _opt(True, "show a tqdm progress bar (stderr)")
-    spec: dict = field(default_factory=dict, metadata={"help": "task spec overrides (spec.KEY=VALUE)"})
-
-
-# ----------------------------------------------------------------------------------- parsing
-_TRUE, _FALSE = {"true", "1", "yes", "on"}, {"false", "0", "no", "off"}
-
-
-def _fields() -> dict[str, dataclasses.Field]:
-    return {f.name: f for f in dataclasses.fields(RecordConfig)}
-
-
-def _valid_keys() -> str:
-    return ", ".join([*(k for k in _fields() if k != "spec"), "spec.KEY"])
-
-
-def _convert(key: str, raw: Any, typ: Any) -> Any:
-    hints = typing.get_type_hints(RecordConfig)
-    typ = hints.get(key, typ)
-    optional = typing.get_origin(typ) is typing.Union and type(None) in typing.get_args(typ)
-    base = next((a for a in typing.get_args(typ) if a is not type(None)), typ) if optional else typ
-    if optional and (raw is None or (isinstance(raw, str) and raw.strip().lower() in ("null", "none", "~", ""))):
-        return None
-    if base is bool:
-        if isinstance(raw, bool):
-            return raw
-        low = str(raw).strip().lower()
-        if low in _TRUE:
-            return True
-        if low in _FALSE:
-            return False
-        raise RecordError(f"{key}={raw!r}: expected true or false")
-    if base is int:
-        if isinstance(raw, bool):
-            raise RecordError(f"{key}={raw!r}: expected an integer")
-        try:
-            return int(str(raw))
-        except ValueError:
-            raise RecordError(f"{key}={raw!r}: expected an integer") from None
-    if base is float:
-        try:
-            return float(raw)
-        except (TypeError, ValueError):
-            raise RecordError(f"{key}={raw!r}: expected a number") from None
-    if base is str:
-        return str(raw)
-    return raw
-
-
-def _yaml_value(raw: str) -> Any:
-    import yaml
-
-    try:
-        return yaml.safe_load(raw) if raw.strip() else ""
-    except yaml.YAMLError:
-        return raw
-
-
 def config_from(values: Mapping[str, Any]) -> RecordConfig:
-    """A :class:`RecordConfig` from a mapping (``spec`` a mapping or ``spec.KEY`` entries)."""
-    fields_ = _fields()
-    cfg = RecordConfig()
-    spec: dict[str, Any] = {}
+    """A typed :class:`RecordConfig` from a mapping (``spec`` a mapping, or ``spec.KEY`` entries)."""
+    nested: dict[str, Any] = {}
     for key, value in values.items():
-        if key.startswith("spec."):
-            name = key[len("spec."):]
-            if not name:
-                raise RecordError("spec. needs a key: spec.KEY=VALUE")
-            spec[name] = value
-            continue
-        if key == "spec":
-            if not isinstance(value, Mapping):
-                raise RecordError(f"spec must be a mapping of spec keys, got {value!r}; use spec.KEY=VALUE")
-            spec.update(value)
-            continue
-        if key not in fields_:
-            raise RecordError(f"unknown key {key!r}; valid keys: {_valid_keys()}")
-        setattr(cfg, key, _convert(key, value, fields_[key].type))
-    cfg.spec = spec
-    return cfg
-
-
-def parse_args(argv: Sequence[str]) -> RecordConfig:
-    values: dict[str, Any] = {}
-    for arg in argv:
-        if "=" not in arg:
-            raise RecordError(f"argument {arg!r} is not key=value; valid keys: {_valid_keys()}")
-        key, raw = arg.split("=", 1)
-        key = key.strip()
-        if key in values:
-            raise RecordError(f"{key} given twice")
-        values[key] = _yaml_value(raw) if key.startswith("spec.") else raw
-    return config_from(values)
-
-
-def usage() -> str:
-    lines = ["usage: python -m affordvla.record task=pick_cube episodes=N [key=value ...] [spec.KEY=VALUE ...]", "", "keys:"]
-    for f in dataclasses.fields(RecordConfig):
-        default = f.default if f.default is not dataclasses.MISSING else "{}"
-        lines.append(f"  {f.name + ('.KEY' if f.name == 'spec' else ''):<22} {f.metadata.get('help', '')} (default: {default!r})")
-    return "\n".join(lines)
+        head, dot, rest = str(key).partition(".")
+        if dot:
+            if not rest:
+                raise ConfigError(f"{key}= needs a key after the dot ({head}.KEY=VALUE)")
+            nested.setdefault(head, {})[rest] = value
+        else:
+            nested[head] = value
+    try:
+        return cli.parse_config(RecordConfig, [], bases=[OmegaConf.create(nested)])
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 # ----------------------------------------------------------------------------------- resolving
@@ -230,38 +123,38 @@ def resolve(cfg: RecordConfig) -> ResolvedRecord:
     from affordvla.data.lerobot.video import resolve_codec
 
     if cfg.task not in task_names(recordable=True):
-        raise RecordError(f"unknown task {cfg.task!r}; valid tasks: {', '.join(task_names(recordable=True))}")
+        raise ConfigError(f"unknown task {cfg.task!r}; valid tasks: {', '.join(task_names(recordable=True))}")
     try:
         spec_obj = make_spec(cfg.task, _typed_spec(cfg.task, cfg.spec))
     except (ValueError, TypeError) as exc:
-        raise RecordError(str(exc)) from None
+        raise ConfigError(str(exc)) from None
     spec = spec_to_dict(spec_obj)
     if cfg.episodes < 1:
-        raise RecordError(f"episodes={cfg.episodes}: must be >= 1")
+        raise ConfigError(f"episodes={cfg.episodes}: must be >= 1")
     if cfg.workers < 1:
-        raise RecordError(f"workers={cfg.workers}: must be >= 1")
+        raise ConfigError(f"workers={cfg.workers}: must be >= 1")
     if cfg.seed < 0:
-        raise RecordError(f"seed={cfg.seed}: must be >= 0")
+        raise ConfigError(f"seed={cfg.seed}: must be >= 0")
     if not (cfg.expert_noise >= 0.0 and math.isfinite(cfg.expert_noise)):
-        raise RecordError(f"expert_noise={cfg.expert_noise}: must be a finite number >= 0")
+        raise ConfigError(f"expert_noise={cfg.expert_noise}: must be a finite number >= 0")
     if cfg.steps_after_success < 0:
-        raise RecordError(f"steps_after_success={cfg.steps_after_success}: must be >= 0")
+        raise ConfigError(f"steps_after_success={cfg.steps_after_success}: must be >= 0")
     if cfg.episode_timeout_s <= 0:
-        raise RecordError(f"episode_timeout_s={cfg.episode_timeout_s}: must be > 0")
+        raise ConfigError(f"episode_timeout_s={cfg.episode_timeout_s}: must be > 0")
     control = int(spec.get("control_freq", 10))
     fps = control if cfg.fps is None else int(cfg.fps)
     if fps != control:
-        raise RecordError(f"fps={fps} but the task steps at spec.control_freq={control} Hz: one frame per step, "
+        raise ConfigError(f"fps={fps} but the task steps at spec.control_freq={control} Hz: one frame per step, "
                           f"so fps must equal it (set spec.control_freq={fps} to record at {fps} Hz)")
     try:
         resolve_codec(cfg.codec)
     except DatasetFormatError as exc:
-        raise RecordError(f"codec={cfg.codec!r}: {exc}") from None
+        raise ConfigError(f"codec={cfg.codec!r}: {exc}") from None
     if cfg.codec not in ("av1", "h264"):
-        raise RecordError(f"codec={cfg.codec!r}; valid: av1, h264")
+        raise ConfigError(f"codec={cfg.codec!r}; valid: av1, h264")
     views = list(spec.get("cameras", []))
     if not views:
-        raise RecordError("the spec has no cameras; set spec.cameras=[primary,wrist]")
+        raise ConfigError("the spec has no cameras; set spec.cameras=[primary,wrist]")
     out = Path(cfg.out).expanduser() if cfg.out else project_root() / "data" / cfg.task
     out = out.absolute()
     identity = {
@@ -299,22 +192,22 @@ def _typed_spec(task: str, overrides: Mapping[str, Any]) -> dict[str, Any]:
         where = f"spec.{key}={value!r}"
         if isinstance(default, bool):
             if not isinstance(value, bool):
-                raise RecordError(f"{where}: expected true or false")
+                raise ConfigError(f"{where}: expected true or false")
         elif isinstance(default, int):
             if isinstance(value, bool) or not isinstance(value, int):
-                raise RecordError(f"{where}: expected an integer")
+                raise ConfigError(f"{where}: expected an integer")
         elif isinstance(default, float):
             if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise RecordError(f"{where}: expected a number")
+                raise ConfigError(f"{where}: expected a number")
             value = float(value)
         elif isinstance(default, str):
             value = str(value)
         elif isinstance(default, tuple):
             if not isinstance(value, (list, tuple)):
-                raise RecordError(f"{where}: expected a list like {list(default)}")
+                raise ConfigError(f"{where}: expected a list like {list(default)}")
             if default and all(isinstance(d, (int, float)) and not isinstance(d, bool) for d in default):
                 if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value) or len(value) != len(default):
-                    raise RecordError(f"{where}: expected {len(default)} numbers like {list(default)}")
+                    raise ConfigError(f"{where}: expected {len(default)} numbers like {list(default)}")
                 value = [float(v) for v in value]
             elif default and all(isinstance(d, str) for d in default):
                 value = [str(v) for v in value]
@@ -351,7 +244,7 @@ def _run_workers(r: ResolvedRecord, staging: Path, log: Callable[[str], None]) -
     try:
         pool = WorkerPool(staging, workers=min(cfg.workers, cfg.episodes), episode_timeout_s=cfg.episode_timeout_s)
     except FileNotFoundError as exc:  # no sim venv
-        raise RecordError(str(exc)) from None
+        raise ConfigError(str(exc)) from None
     episodes = [{"id": i, "seed": cfg.seed + i} for i in range(cfg.episodes)]
     job = EpisodeJob(mode="record", task=cfg.task, spec=r.spec, episodes=episodes,
                      extra={"expert_noise": cfg.expert_noise, "steps_after_success": cfg.steps_after_success})
@@ -466,14 +359,14 @@ def record(cfg: RecordConfig | ResolvedRecord, *, log: Callable[[str], None] | N
     out = r.out
     if out.exists():
         if not out.is_dir():
-            raise RecordError(f"out={str(out)!r} exists and is not a folder")
+            raise ConfigError(f"out={str(out)!r} exists and is not a folder")
         old = read_record_meta(out)
         if any(out.iterdir()) and old is None:
-            raise RecordError(f"out={str(out)!r} exists and is not a dataset recorded by affordvla.record; "
+            raise ConfigError(f"out={str(out)!r} exists and is not a dataset recorded by affordvla.record; "
                               f"refusing to replace it: choose another out=")
         if old is not None and not cfg.overwrite:
             same = old.get("fingerprint") == r.fingerprint
-            raise RecordError(f"out={str(out)!r} already holds a recording "
+            raise ConfigError(f"out={str(out)!r} already holds a recording "
                               f"({'with the same fingerprint: nothing to do' if same else 'of other settings: ' + describe_mismatch(old, r)}); "
                               f"pass overwrite=true to record it again")
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -611,27 +504,15 @@ def ensure_dataset(cfg: RecordConfig | Mapping[str, Any] | Sequence[str] | None 
     return record(r, log=log)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    from affordvla.data.lerobot import DatasetFormatError
-
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if any(a in ("-h", "--help", "help") for a in argv):
-        print(usage())
+def _record(cfg: RecordConfig) -> int:
+    r = resolve(cfg)
+    old = read_record_meta(r.out)
+    if old is not None and old.get("fingerprint") == r.fingerprint and not cfg.overwrite:
+        print(f"[affordvla] {r.out} is up to date (fingerprint {r.fingerprint[:12]}); nothing to do "
+              f"(overwrite=true records it again)")
         return 0
     try:
-        cfg = parse_args(argv)
-        r = resolve(cfg)
-        old = read_record_meta(r.out)
-        if old is not None and old.get("fingerprint") == r.fingerprint and not cfg.overwrite:
-            print(f"[affordvla] {r.out} is up to date (fingerprint {r.fingerprint[:12]}); nothing to do "
-                  f"(overwrite=true records it again)")
-            return 0
         record(r)
-    except (RecordError, DatasetFormatError) as exc:
-        print(f"affordvla.record: {exc}", file=sys.stderr)
-        print("usage: python -m affordvla.record task=pick_cube episodes=N [key=value ...]  (--help lists the keys)",
-              file=sys.stderr)
-        return 2
     except RecordFailure as exc:
         print(f"affordvla.record: failed: {exc}", file=sys.stderr)
         return 1
@@ -640,6 +521,19 @@ def main(argv: Sequence[str] | None = None) -> int:
               file=sys.stderr)
         return 130
     return 0
+
+
+def _tasks() -> str:
+    from affordvla_sim.tasks import task_names
+
+    return "recordable tasks: " + ", ".join(task_names(recordable=True))
+
+
+COMMAND = cli.Command("record", RecordConfig, __doc__, epilog=_tasks)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return cli.run(COMMAND, _record, argv)
 
 
 if __name__ == "__main__":

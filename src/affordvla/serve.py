@@ -9,16 +9,15 @@ was wrong; the connection stays open and other clients are unaffected.
 """
 from __future__ import annotations
 
-import dataclasses
 import http
 import json
 import logging
 import sys
 import threading
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 import numpy as np
 import torch
@@ -26,6 +25,9 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.server import serve
 
 from affordvla_client.protocol import PROTOCOL_VERSION, ProtocolError, pack, unpack
+
+from affordvla import cli
+from affordvla.errors import ConfigError
 
 log = logging.getLogger("affordvla.serve")
 
@@ -35,16 +37,14 @@ MAX_INSTRUCTION_CHARS = 2000
 
 @dataclass
 class ServeConfig:
-    checkpoint: str = ""
-    host: str = "127.0.0.1"
-    port: int = 8000
-    device: str = "cpu"
-    #: flow-matching integration steps (null: the checkpoint's action_head.num_inference_steps)
-    num_steps: int | None = None
-    #: requests above this size get a too_large error reply
-    max_request_mb: float = 16.0
-    seed: int = 0
-    log_every: int = 100
+    checkpoint: str = cli.option(help="a .ckpt written by affordvla.fit, an exported policy folder or a DeepSpeed folder")
+    host: str = cli.option("127.0.0.1", "interface to bind (0.0.0.0: every interface; the server has no authentication)")
+    port: int = cli.option(8000, "TCP port (0: any free port)")
+    device: str = cli.option("cpu", "torch device of the policy (cpu, cuda, cuda:1)")
+    num_steps: Optional[int] = cli.option(None, "flow-matching integration steps (null: the checkpoint's action_head.num_inference_steps)")
+    max_request_mb: float = cli.option(16.0, "requests above this size get a too_large error reply")
+    seed: int = cli.option(0, "seed of the flow-matching noise generator")
+    log_every: int = cli.option(100, "log timing every N requests")
 
 
 class RequestError(ValueError):
@@ -250,45 +250,11 @@ def server_from_checkpoint(path: str | Path, host: str = "127.0.0.1", port: int 
                         max_request_bytes=max_request_bytes, seed=seed, global_step=step)
 
 
-def parse_args(argv: list[str], cls):
-    """key=value arguments into dataclass ``cls``; unknown keys and bad values fail naming the options."""
-    valid = {f.name: f for f in fields(cls)}
-    values: dict[str, Any] = {}
-    for arg in argv:
-        if "=" not in arg:
-            raise ValueError(f"arguments are key=value; got {arg!r}. Keys: {', '.join(valid)}")
-        key, raw = arg.split("=", 1)
-        if key not in valid:
-            raise ValueError(f"unknown key {key!r}; valid keys: {', '.join(valid)}")
-        default = getattr(cls(), key)
-        try:
-            if raw.lower() in ("null", "none") and (default is None or "None" in str(valid[key].type)):
-                values[key] = None
-            elif isinstance(default, bool):
-                if raw.lower() not in ("true", "false", "1", "0"):
-                    raise ValueError
-                values[key] = raw.lower() in ("true", "1")
-            elif isinstance(default, int) or "int" in str(valid[key].type):
-                values[key] = int(raw)
-            elif isinstance(default, float):
-                values[key] = float(raw)
-            else:
-                values[key] = raw
-        except ValueError:
-            raise ValueError(f"{key}={raw!r}: expected a value of type {valid[key].type}") from None
-    return dataclasses.replace(cls(), **values)
-
-
-def main(argv: list[str] | None = None) -> int:
-    try:
-        cfg = parse_args(sys.argv[1:] if argv is None else argv, ServeConfig)
-        if not cfg.checkpoint:
-            raise ValueError("checkpoint=PATH is required (a .ckpt written by affordvla.fit)")
-        if not Path(cfg.checkpoint).is_file():
-            raise ValueError(f"checkpoint={cfg.checkpoint!r} does not exist")
-    except ValueError as exc:
-        print(f"affordvla.serve: {exc}", file=sys.stderr)
-        return 2
+def _serve(cfg: ServeConfig) -> int:
+    if not Path(cfg.checkpoint).exists():
+        raise ConfigError(f"checkpoint={cfg.checkpoint!r} does not exist (a .ckpt written by affordvla.fit)")
+    if cfg.max_request_mb <= 0:
+        raise ConfigError(f"max_request_mb={cfg.max_request_mb}: must be > 0")
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     server = server_from_checkpoint(cfg.checkpoint, cfg.host, cfg.port, cfg.device, cfg.num_steps,
@@ -307,6 +273,13 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         server.stop()
     return 0
+
+
+COMMAND = cli.Command("serve", ServeConfig, __doc__)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return cli.run(COMMAND, _serve, argv)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""``python -m affordvla.sweep FILE.sweep.yaml [dry_run=true] [max_runs=N] [preset=NAME] [key=value ...]``
+"""``python -m affordvla.sweep FILE.sweep.yaml [dry_run=true] [max_runs=N] [preset=NAME] [-- FIT_OVERRIDE ...]``
 
 Runs a wandb sweep file's grid offline, without a wandb server: the file is checked, the grid is
 expanded in the order wandb's grid search uses (parameters sorted by name, the last name varying
@@ -16,8 +16,8 @@ each ``key=value`` written as wandb writes it (``f"{key}={value}"``). ``python``
 PATH as under an agent started in an activated venv: the folder of the interpreter running this
 module is put first on the runs' PATH.
 
-Options (everything else is a ``key=value`` Hydra override appended to every run, after the
-sweep's own arguments, so it wins): ``dry_run=true`` prints the commands and runs nothing;
+Options (``key=value``; ``--help`` lists them); every argument after ``--`` is a Hydra override
+appended to every run, after the sweep's own arguments, so they win; ``dry_run=true`` prints the commands and runs nothing;
 ``max_runs=N`` stops after N runs (the sweep's ``run_cap`` applies too); ``preset=NAME`` appends
 the fit overrides of an ablation preset (``configs/ablate/NAME.yaml``, see :mod:`affordvla.ablate`)
 for each run's ``experiment`` (not its sim evaluation: that is ``affordvla.ablate``'s job). Failed runs are reported and the sweep goes on; the summary lists
@@ -37,11 +37,14 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, List, Optional, Sequence
 
 import yaml
+
+from affordvla import cli
+from affordvla.errors import ConfigError
 
 #: top-level keys of a wandb sweep configuration (wandb's sweep config schema)
 SWEEP_KEYS = ("apiVersion", "kind", "controller", "description", "program", "job", "image_uri", "entity", "project",
@@ -50,11 +53,6 @@ METHODS = ("grid", "random", "bayes", "custom")
 DEFAULT_COMMAND = ("${env}", "${interpreter}", "${program}", "${args}")
 MACROS = ("env", "interpreter", "program", "args", "args_no_hyphens", "args_no_equals", "args_no_boolean_flags",
           "args_json", "args_json_file", "args_append_hydra", "args_override_hydra")
-OPTIONS = ("dry_run", "max_runs", "preset")
-
-
-class SweepError(ValueError):
-    """An invalid sweep file or runner argument; the message names the file and key."""
 
 
 @dataclass
@@ -80,8 +78,8 @@ class RunOutcome:
         return self.returncode == 0
 
 
-def _err(path: Path, key: str, msg: str) -> SweepError:
-    return SweepError(f"{path}: {key}: {msg}")
+def _err(path: Path, key: str, msg: str) -> ConfigError:
+    return ConfigError(f"{path}: {key}: {msg}")
 
 
 def _is_macro(chunk: str) -> bool:
@@ -89,16 +87,16 @@ def _is_macro(chunk: str) -> bool:
 
 
 def load_sweep(path: str | Path) -> Sweep:
-    """Read and check a sweep file; the grid is expanded. :class:`SweepError` names file and key."""
+    """Read and check a sweep file; the grid is expanded. :class:`ConfigError` names file and key."""
     path = Path(path)
     if not path.is_file():
-        raise SweepError(f"{path}: no such sweep file")
+        raise ConfigError(f"{path}: no such sweep file")
     try:
         cfg = yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
-        raise SweepError(f"{path}: not valid YAML: {exc}") from None
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
     if not isinstance(cfg, dict):
-        raise SweepError(f"{path}: a sweep file is a mapping of wandb sweep keys, got {type(cfg).__name__}")
+        raise ConfigError(f"{path}: a sweep file is a mapping of wandb sweep keys, got {type(cfg).__name__}")
     unknown = [k for k in cfg if k not in SWEEP_KEYS]
     if unknown:
         raise _err(path, ", ".join(map(str, unknown)), f"unknown top-level key(s); a wandb sweep file has: {', '.join(SWEEP_KEYS)}")
@@ -216,67 +214,47 @@ def child_env() -> dict[str, str]:
 
 
 @dataclass
-class RunnerArgs:
-    path: Path
-    dry_run: bool = False
-    max_runs: int | None = None
-    preset: str | None = None
-    extra: list[str] = field(default_factory=list)
+class SweepArgs:
+    sweep: str = cli.option(help="the wandb sweep file (FILE.sweep.yaml; also accepted as the first bare argument)")
+    dry_run: bool = cli.option(False, "print the commands and run nothing")
+    max_runs: Optional[int] = cli.option(None, "stop after N runs (the sweep's run_cap applies too; null: the whole grid)")
+    preset: Optional[str] = cli.option(None, "append the fit overrides of configs/ablate/<preset>.yaml for each run's experiment")
+    overrides: List[str] = cli.option(help="fit overrides appended to every run after the sweep's own arguments "
+                                           "(also: every argument after --)", default_factory=list)
+
+    @property
+    def path(self) -> Path:
+        return Path(self.sweep)
 
 
-def _bool(key: str, value: str) -> bool:
-    v = value.strip().lower()
-    if v in ("true", "1", "yes"):
-        return True
-    if v in ("false", "0", "no"):
-        return False
-    raise SweepError(f"{key}={value!r}: expected true or false")
-
-
-def parse_args(argv: Sequence[str]) -> RunnerArgs:
-    argv = list(argv)
-    if not argv or "=" in argv[0]:
-        raise SweepError("usage: python -m affordvla.sweep FILE.sweep.yaml [dry_run=true] [max_runs=N] [preset=NAME] "
-                         "[key=value ...]")
-    args = RunnerArgs(Path(argv[0]))
-    for arg in argv[1:]:
-        if "=" not in arg:
-            raise SweepError(f"arguments after the sweep file are key=value, got {arg!r}")
-        key, value = arg.split("=", 1)
-        if key == "dry_run":
-            args.dry_run = _bool(key, value)
-        elif key == "max_runs":
-            try:
-                args.max_runs = int(value)
-            except ValueError:
-                raise SweepError(f"max_runs={value!r}: expected a positive integer") from None
-            if args.max_runs < 1:
-                raise SweepError(f"max_runs={value}: expected a positive integer")
-        elif key == "preset":
-            args.preset = value
-        else:
-            args.extra.append(arg)
+def parse_args(argv: Sequence[str]) -> SweepArgs:
+    args: SweepArgs = cli.parse_config(SweepArgs, argv, positional="sweep", passthrough="overrides")
+    if args.max_runs is not None and args.max_runs < 1:
+        raise ConfigError(f"max_runs={args.max_runs}: expected a positive integer (or null: the whole grid)")
+    for o in args.overrides:
+        if "=" not in o:
+            raise ConfigError(f"overrides entry {o!r} is not key=value")
     return args
 
 
-def plan(args: RunnerArgs) -> tuple[Sweep, list[tuple[dict[str, Any], list[str]]]]:
-    """The sweep and each run's (parameters, argv), after max_runs; raises :class:`SweepError`."""
+def plan(args: SweepArgs) -> tuple[Sweep, list[tuple[dict[str, Any], list[str]]]]:
+    """The sweep and each run's (parameters, argv), after max_runs; raises :class:`ConfigError`."""
     sweep = load_sweep(args.path)
     runs = sweep.runs[: args.max_runs] if args.max_runs else sweep.runs
     preset = None
     if args.preset is not None:
-        from affordvla.ablate import AblateError, load_preset
+        from affordvla.ablate import ConfigError, load_preset
 
         try:
             preset = load_preset(args.preset)
-        except AblateError as exc:
-            raise SweepError(f"preset={args.preset}: {exc}") from None
+        except ConfigError as exc:
+            raise ConfigError(f"preset={args.preset}: {exc}") from None
     out = []
     for params in runs:
-        extra = list(args.extra)
+        extra = list(args.overrides)
         if preset is not None:
             if "experiment" not in params:
-                raise SweepError(f"{args.path}: preset= needs an experiment parameter in the sweep")
+                raise ConfigError(f"{args.path}: preset= needs an experiment parameter in the sweep")
             from affordvla.ablate import preset_overrides
 
             extra = preset_overrides(preset, str(params["experiment"])) + extra
@@ -332,17 +310,8 @@ def summary(outcomes: list[RunOutcome]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if any(a in ("-h", "--help", "help") for a in argv):
-        print(__doc__)
-        return 0
-    try:
-        args = parse_args(argv)
-        sweep, runs = plan(args)
-    except SweepError as exc:
-        print(f"affordvla.sweep: {exc}", file=sys.stderr)
-        return 2
+def _sweep(args: SweepArgs) -> int:
+    sweep, runs = plan(args)
     try:
         outcomes = execute(sweep, runs, dry_run=args.dry_run)
     except KeyboardInterrupt:
@@ -352,6 +321,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     print(summary(outcomes))
     return 0 if all(o.ok for o in outcomes) else 1
+
+
+COMMAND = cli.Command("sweep", SweepArgs, __doc__, parser=parse_args, passthrough="overrides")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return cli.run(COMMAND, _sweep, argv)
 
 
 if __name__ == "__main__":

@@ -28,8 +28,10 @@ import math
 from pathlib import Path
 import re
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Iterable, Mapping, Optional, Sequence
 
+from affordvla import cli
+from affordvla.errors import ConfigError, InputError
 from affordvla.utils.stats import wilson_interval
 
 FORMATS = ("markdown", "latex")
@@ -742,23 +744,17 @@ def _entries_from_results(path: str | Path) -> dict[str, Any]:
     return found
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m affordvla.tables results=[eval/libero,eval/bridge,eval/plus] [format=markdown|latex] [out=FILE]``:
-    the paper's benchmark tables with our rows, from evaluation results (suites/tasks/categories
-    from several result files are combined; one entry given twice is an error)."""
-    import sys
+@dataclass
+class TablesConfig:
+    results: Any = cli.option(help="result folders or results.json files of affordvla.evaluate: one, or a list [A,B,...]")
+    format: str = cli.option("markdown", "output format", choices=FORMATS)
+    out: Optional[str] = cli.option(None, "also write the tables to this file (null: print only)")
 
-    args = dict(a.partition("=")[::2] for a in (sys.argv[1:] if argv is None else argv))
-    unknown = set(args) - {"results", "format", "out"}
-    if unknown or "results" not in args:
-        print(f"affordvla.tables: usage: results=[DIR_OR_JSON,...] [format={'|'.join(FORMATS)}] [out=FILE]"
-              + (f"; unknown: {sorted(unknown)}" if unknown else ""), file=sys.stderr)
-        return 2
-    fmt = args.get("format", "markdown")
-    if fmt not in FORMATS:
-        print(f"affordvla.tables: format={fmt!r}; valid: {', '.join(FORMATS)}", file=sys.stderr)
-        return 2
-    paths = [x.strip() for x in args["results"].strip("[]").split(",") if x.strip()]
+
+def _tables(cfg: TablesConfig) -> int:
+    paths = [str(x).strip() for x in cli.as_list(cfg.results) if str(x).strip()]
+    if not paths:
+        raise ConfigError("results= names no result folder (results=DIR or results=[DIR,...])")
     combined: dict[str, dict[str, Any]] = {}
     try:
         for path in paths:
@@ -769,20 +765,29 @@ def main(argv: Sequence[str] | None = None) -> int:
                     raise ValueError(f"{path}: {bench} entries {sorted(twice)} also come from an earlier results file")
                 into.update(entries)
     except (FileNotFoundError, ValueError) as exc:
-        print(f"affordvla.tables: {exc}", file=sys.stderr)
-        return 2
+        raise InputError(str(exc)) from None
     parts = []
     if "libero" in combined or "simpler" in combined:
-        parts.append(benchmark_table(combined.get("libero"), combined.get("simpler"), fmt=fmt))
+        parts.append(benchmark_table(combined.get("libero"), combined.get("simpler"), fmt=cfg.format))
     if "libero_plus" in combined:
-        parts.append(libero_plus_table(combined["libero_plus"], fmt=fmt))
+        parts.append(libero_plus_table(combined["libero_plus"], fmt=cfg.format))
     text = "\n".join(parts)
-    if "out" in args:
+    if cfg.out:
         from affordvla.utils.io import atomic_write_text
 
-        atomic_write_text(Path(args["out"]), text)
+        atomic_write_text(Path(cfg.out), text)
     print(text)
     return 0
+
+
+COMMAND = cli.Command("tables", TablesConfig,
+                      """``python -m affordvla.tables results=[eval/libero,eval/bridge,eval/plus] [format=markdown|latex] [out=FILE]``:
+    the paper's benchmark tables with our rows, from evaluation results (suites/tasks/categories
+    from several result files are combined; one entry given twice is an error).""")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return cli.run(COMMAND, _tables, argv)
 
 
 if __name__ == "__main__":

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import sys
 
-from affordvla.config.validate import ConfigError, validate
-from affordvla.fit import compose_config
+from affordvla.config.validate import validate
+from affordvla import cli
+from affordvla.fit import compose_config, fit_command
 
 
 def check(overrides: list[str]) -> str:
@@ -32,18 +33,15 @@ def check(overrides: list[str]) -> str:
     return "\n".join(lines)
 
 
+COMMAND = fit_command("validate", __doc__)
+
+
 def main(argv: list[str] | None = None) -> int:
-    from hydra.errors import HydraException
+    def body(_cfg) -> int:
+        print(check(list(sys.argv[1:] if argv is None else argv)))
+        return 0
 
-    from affordvla.data.lerobot import DatasetFormatError
-
-    argv = sys.argv[1:] if argv is None else argv
-    try:
-        print(check(argv))
-    except (ConfigError, DatasetFormatError, HydraException) as exc:
-        print(f"affordvla.validate: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    return cli.run(COMMAND, body, argv)
 
 
 if __name__ == "__main__":

@@ -13,13 +13,20 @@ from typing import Any, Dict, List, Optional
 
 from omegaconf import MISSING
 
+from affordvla.cli import option
+
 
 @dataclass
 class LoraConfig:
+    #: LoRA adapters on the VLM's text layers (peft)
     enabled: bool = False
+    #: LoRA rank
     r: int = 16
+    #: LoRA alpha (scale alpha/r)
     alpha: int = 32
+    #: LoRA dropout
     dropout: float = 0.05
+    #: module names LoRA wraps
     target_modules: List[str] = field(default_factory=lambda: ["q_proj", "v_proj"])
 
 
@@ -27,8 +34,11 @@ class LoraConfig:
 class ImageConfig:
     """Qwen-VL image input. Paper: 224 px upsized by smart-resize to 256 -> 16x16 patches."""
 
+    #: [H, W] the images are resized to before patching (multiples of patch_size * spatial_merge_size)
     resize_to: List[int] = field(default_factory=lambda: [256, 256])
+    #: per-channel normalisation mean
     mean: List[float] = field(default_factory=lambda: [0.5, 0.5, 0.5])
+    #: per-channel normalisation std
     std: List[float] = field(default_factory=lambda: [0.5, 0.5, 0.5])
 
 
@@ -36,36 +46,63 @@ class ImageConfig:
 class BackboneConfig:
     """Qwen3-VL. ``pretrained_path`` (a local folder) overrides the architecture fields."""
 
+    #: name of this architecture preset (configs/backbone/<preset>.yaml)
     preset: str = "tiny"
+    #: local Qwen3-VL folder (config.json, weights, tokenizer); null: random init from the fields below
     pretrained_path: Optional[str] = None
+    #: allow training from random weights when pretrained_path is null (false: refuse)
     allow_random_init: bool = True
+    #: vocabulary of the built-in tokenizer (random init only)
     tokenizer_vocab_size: int = 512
+    #: LLM hidden size
     text_hidden_size: int = 64
+    #: LLM MLP size
     text_intermediate_size: int = 128
+    #: LLM decoder layers
     text_layers: int = 2
+    #: LLM attention heads
     text_heads: int = 4
+    #: LLM key/value heads (GQA)
     text_kv_heads: int = 2
+    #: LLM head dim
     text_head_dim: int = 16
+    #: M-RoPE split of the rotary dims over (t, h, w)
     mrope_section: List[int] = field(default_factory=lambda: [4, 2, 2])
+    #: rotary base
     rope_theta: float = 10000.0
+    #: longest sequence
     max_position_embeddings: int = 4096
+    #: share input and output embeddings
     tie_word_embeddings: bool = True
+    #: vision encoder blocks
     vision_depth: int = 2
+    #: vision encoder width
     vision_hidden_size: int = 32
+    #: vision encoder MLP size
     vision_intermediate_size: int = 64
+    #: vision encoder attention heads
     vision_heads: int = 4
+    #: vision patch side in pixels
     patch_size: int = 16
+    #: patches merged per side into one visual token
     spatial_merge_size: int = 2
+    #: frames per temporal patch (images are repeated)
     temporal_patch_size: int = 2
+    #: learned vision position embeddings (a square grid)
     num_position_embeddings: int = 64
+    #: vision blocks whose features are injected into early LLM layers (DeepStack)
     deepstack_visual_indexes: List[int] = field(default_factory=lambda: [1])
     image: ImageConfig = field(default_factory=ImageConfig)
+    #: attention kernel
     attn_implementation: str = "sdpa"
     #: one batched attention call for same-size images and a matmul patch embedding in the vision
     #: encoder (same weights and maths; affordvla.models.fused_vision); false: transformers' own
     fused_vision: bool = True
+    #: parameter dtype of the backbone
     dtype: str = "float32"
+    #: recompute activations in backward (memory for time)
     gradient_checkpointing: bool = False
+    #: train the vision encoder or not
     freeze_vision_encoder: bool = False
     lora: LoraConfig = field(default_factory=LoraConfig)
 
@@ -74,10 +111,15 @@ class BackboneConfig:
 class AffordanceHeadConfig:
     """The two-way query-patch decoder D_aff and the <AFF> queries (K per view)."""
 
+    #: <AFF> query tokens per view (K)
     num_queries: int = 4
+    #: decoder width
     dim: int = 256
+    #: two-way decoder layers
     num_layers: int = 2
+    #: decoder attention heads
     num_heads: int = 8
+    #: decoder MLP size
     mlp_dim: int = 1024
 
 
@@ -85,10 +127,15 @@ class AffordanceHeadConfig:
 class PoolingConfig:
     """Mask pooling: ``hard`` (region), ``soft`` (dense), ``topk_st`` (sparse top-k straight-through)."""
 
+    #: mask pooling strategy (affordvla.models.pooling.POOLING)
     name: str = "topk_st"
+    #: patches kept by topk_st
     k: int = 16
+    #: temperature of the soft mask
     tau: float = 1.0
+    #: hard pooling: mask probability above which a patch is in the region
     threshold: float = 0.5
+    #: mask logits -> weights: sigmoid or softmax
     normalization: str = "sigmoid"
     #: extension (paper: 0): Fourier features of the selection's centroid on the patch grid are
     #: concatenated to the pooled feature before W_aff (affordvla.models.pooling.AffordanceEmbedder)
@@ -107,7 +154,9 @@ class AffordanceConfig:
     external segmenter (``mask_key`` in the batch) condition the action head. ``gt``: oracle masks.
     """
 
+    #: where the affordance comes from (affordvla.models.affordance_source)
     source: str = "internal"
+    #: batch key of the external masks (source=external)
     mask_key: str = "external_masks"
     #: ``external`` only: a frozen segmenter (e.g. ``color_prompt``) that produces the masks from
     #: the images and instruction whenever the batch/observation lacks ``mask_key``
@@ -119,20 +168,29 @@ class StageConfig:
     """One training stage. Length: ``steps`` or ``fraction`` of trainer.max_steps; a last stage with
     neither runs to the end. ``pool_with``: ``gt`` or ``predicted``. ``freeze``: parts not trained."""
 
+    #: stage name (logged)
     name: str = "main"
+    #: stage length in steps
     steps: Optional[int] = None
+    #: stage length as a fraction of trainer.max_steps
     fraction: Optional[float] = None
+    #: masks pooled in this stage: gt or predicted
     pool_with: str = "predicted"
+    #: parts not trained in this stage (vlm, affordance_head, action_head, w_aff)
     freeze: List[str] = field(default_factory=list)
+    #: weight of the flow-matching loss
     act_loss_weight: float = 1.0
+    #: weight of the BCE mask loss
     aff_loss_weight: float = 0.5
-    # LR warmup of this stage; null: optim.warmup_steps / optim.warmup_ratio
+    #: LR warmup of this stage; null: optim.warmup_steps / optim.warmup_ratio
     warmup_steps: Optional[int] = None
 
 
 @dataclass
 class ScheduleConfig:
+    #: schedule name (configs/schedule/<name>.yaml)
     name: str = "two_stage"
+    #: the stages, in order
     stages: List[StageConfig] = field(default_factory=lambda: [StageConfig()])
 
 
@@ -140,20 +198,35 @@ class ScheduleConfig:
 class ActionHeadConfig:
     """GR00T-style flow-matching DiT (paper: DiT-B, 16 layers). Chunk H and action dim D."""
 
+    #: actions per predicted chunk (H)
     chunk_size: int = 8
+    #: action dimensions (D)
     action_dim: int = 7
+    #: proprioceptive state dimensions
     state_dim: int = 8
+    #: DiT width
     hidden_dim: int = 768
+    #: DiT blocks
     num_layers: int = 16
+    #: DiT attention heads
     num_heads: int = 12
+    #: width of the VLM/affordance features the DiT cross-attends to
     output_dim: int = 1024
+    #: learned future tokens in the DiT input
     num_future_tokens: int = 32
+    #: Euler steps of the flow at inference
     num_inference_steps: int = 4
+    #: noise draws per sample in training (GR00T)
     repeated_diffusion_steps: int = 4
+    #: Beta(alpha, beta) of the flow time t
     noise_beta_alpha: float = 1.5
+    #: Beta(alpha, beta) of the flow time t
     noise_beta_beta: float = 1.0
+    #: t is scaled into [0, s]
     noise_s: float = 0.999
+    #: discretisation of t for the timestep embedding
     num_timestep_buckets: int = 1000
+    #: DiT dropout
     dropout: float = 0.0
     #: DiT block form: ``groot`` (GR00T's gate-free AdaLN on the attention norm, as the paper keeps
     #: it) or ``adaln_zero`` (the DiT paper's zero-initialised gated AdaLN on attention and MLP)
@@ -165,11 +238,15 @@ class NormalizationConfig:
     """Per-key normalisation: ``min_max`` (to [-1, 1]), ``mean_std``, ``identity``.
     ``*_identity_dims``: dims kept raw (reference: the gripper, last action dim)."""
 
+    #: action normalisation (min_max, mean_std, identity)
     action: str = "min_max"
+    #: state normalisation (min_max, mean_std, identity)
     state: str = "min_max"
     #: ``meta``: read meta/stats.json where it has the key (else compute); ``compute``: from the training frames
     stats: str = "meta"
+    #: action dims kept raw (the gripper)
     action_identity_dims: List[int] = field(default_factory=lambda: [-1])
+    #: state dims kept raw
     state_identity_dims: List[int] = field(default_factory=list)
 
 
@@ -179,9 +256,13 @@ class ModalityConfig:
     key of each view in ``data.views``, in the same order. ``masks``: batch mask key -> parquet
     column prefix (``<prefix>.<view>`` holds mask PNG paths relative to the mask root)."""
 
+    #: camera feature key of each view in data.views
     cameras: List[str] = field(default_factory=list)
+    #: state column
     state: str = "observation.state"
+    #: action column
     action: str = "action"
+    #: batch mask key -> parquet column prefix
     masks: Dict[str, str] = field(default_factory=lambda: {"masks": "affordance_mask", "external_masks": "affordance_mask"})
 
 
@@ -189,17 +270,22 @@ class ModalityConfig:
 class DatasetSourceConfig:
     """One LeRobot dataset of a mixture; ``weight`` is its share of the samples drawn."""
 
+    #: LeRobot dataset folder
     root: str = MISSING
+    #: its share of the samples drawn
     weight: float = 1.0
-    mask_root: Optional[str] = None  # default: <root>/affordance_masks
+    mask_root: Optional[str] = None  # mask root of this dataset (null: <root>/affordance_masks)
 
 
 @dataclass
 class DataConfig:
+    #: dataset kind (affordvla.data.datamodule.DATASETS)
     name: str = "synthetic"
+    #: camera views the policy sees, in order
     views: List[str] = field(default_factory=lambda: ["primary", "wrist"])
     #: synthetic: render size; lerobot: frames and masks are resized to this square size (null: native)
     image_size: Optional[int] = 128
+    #: LeRobot datasets of the mixture ({root, weight, mask_root})
     sources: List[DatasetSourceConfig] = field(default_factory=list)
     modality: ModalityConfig = field(default_factory=ModalityConfig)
     #: fraction of episodes held out for validation (lerobot), seeded
@@ -208,22 +294,31 @@ class DataConfig:
     skip_bad_frames: bool = False
     #: the start-up validation pass opens every mask PNG header and checks video frame counts
     check_files: bool = True
+    #: synthetic: training samples
     num_train_samples: int = 512
+    #: synthetic: validation samples
     num_val_samples: int = 64
+    #: synthetic: objects per scene
     num_objects: int = 3
     #: (min, max) object size as a fraction of the image side
     object_size: List[float] = field(default_factory=lambda: [0.2, 0.3])
+    #: synthetic: probability a sample ends its episode
     episode_end_prob: float = 0.1
     #: mask keys the data provides (subset of what the dataset can give; [] = no masks)
     mask_keys: List[str] = field(default_factory=lambda: ["masks", "external_masks"])
+    #: training batch per device
     batch_size: int = 8
+    #: validation batch
     val_batch_size: int = 16
+    #: DataLoader worker processes
     num_workers: int = 0
     #: lerobot: ``memory`` decodes every frame (resized) and reads every mask once at start-up,
     #: episode by episode, through the same reader and checks, and serves samples from RAM;
     #: ``none`` decodes per sample. A dataset over ``cache_max_gb`` is not cached (logged).
     cache: str = "none"
+    #: data.cache=memory only up to this size
     cache_max_gb: float = 4.0
+    #: seed of the split and the sampler
     seed: int = 0
     normalization: NormalizationConfig = field(default_factory=NormalizationConfig)
 
@@ -234,14 +329,23 @@ class OptimConfig:
     ``min_lr`` after a linear warmup, restarted at each stage. Warmup: ``warmup_steps`` or
     ``warmup_ratio`` of each stage."""
 
+    #: LR of the VLM
     lr_vlm: float = 1.0e-5
+    #: LR of the action head
     lr_action_head: float = 1.0e-4
+    #: LR of the affordance head, <AFF> queries and W_aff
     lr_rest: float = 2.5e-5
+    #: cosine floor
     min_lr: float = 1.0e-6
+    #: AdamW betas
     betas: List[float] = field(default_factory=lambda: [0.9, 0.95])
+    #: AdamW eps
     eps: float = 1.0e-8
+    #: AdamW weight decay
     weight_decay: float = 1.0e-8
+    #: linear warmup steps per stage (wins over warmup_ratio)
     warmup_steps: Optional[int] = None
+    #: warmup as a fraction of each stage
     warmup_ratio: Optional[float] = 0.05
 
 
@@ -250,35 +354,56 @@ class DeepSpeedConfig:
     """ZeRO settings used when ``trainer.strategy=deepspeed`` (:mod:`affordvla.training.strategies`).
     Gradient accumulation and clipping come from the trainer keys, not from here."""
 
+    #: ZeRO stage (2: optimizer state and gradients sharded)
     stage: int = 2
+    #: optimizer state on CPU
     offload_optimizer: bool = False
+    #: overlap gradient reduction with backward
     overlap_comm: bool = True
+    #: copy gradients into one buffer
     contiguous_gradients: bool = True
+    #: allgather bucket (elements)
     allgather_bucket_size: int = 200_000_000
+    #: reduce bucket (elements)
     reduce_bucket_size: int = 200_000_000
-    # consolidate the final sharded checkpoint into one file (checkpoints/last.consolidated.ckpt) at the end
+    #: consolidate the final sharded checkpoint into one file (checkpoints/last.consolidated.ckpt) at the end
     consolidate_at_end: bool = True
 
 
 @dataclass
 class TrainerConfig:
+    #: cpu, gpu, auto
     accelerator: str = "cpu"
+    #: devices per node
     devices: int = 1
+    #: nodes
     num_nodes: int = 1
-    # auto | ddp | ddp_spawn | deepspeed (ZeRO, see trainer.deepspeed) | any Lightning strategy name
+    #: auto | ddp | ddp_spawn | deepspeed (ZeRO, see trainer.deepspeed) | any Lightning strategy name
     strategy: str = "auto"
     deepspeed: DeepSpeedConfig = field(default_factory=DeepSpeedConfig)
+    #: Lightning precision (32-true, bf16-mixed, ...)
     precision: str = "32-true"
+    #: optimizer steps in all
     max_steps: int = 200
+    #: run N batches of train/val only (0: off)
     fast_dev_run: int = 0
+    #: logging interval
     log_every_n_steps: int = 5
+    #: validate every N steps (null: once per epoch)
     val_check_interval: Optional[int] = None
+    #: fraction or count of validation batches
     limit_val_batches: float = 1.0
+    #: validation batches before training
     num_sanity_val_steps: int = 0
+    #: gradient accumulation
     accumulate_grad_batches: int = 1
+    #: gradient norm clip (0: off)
     gradient_clip_val: float = 1.0
+    #: deterministic kernels
     deterministic: bool = False
+    #: tqdm progress bar
     enable_progress_bar: bool = True
+    #: cudnn.benchmark
     benchmark: bool = False
 
 
@@ -286,15 +411,20 @@ class TrainerConfig:
 class LoggerConfig:
     """``csv``, ``tensorboard``, ``wandb`` (offline unless ``offline: false``) or ``none``."""
 
+    #: logger
     name: str = "csv"
+    #: wandb / tensorboard project
     project: str = "affordvla"
-    # wandb: null = online when a login exists (WANDB_API_KEY or `wandb login`'s ~/.netrc), else offline;
-    # true/false force it. Offline runs sync later with `wandb sync <run_dir>/wandb/offline-run-*`
+    #: wandb: null = online when a login exists (WANDB_API_KEY or `wandb login`'s ~/.netrc), else offline;
+    #: true/false force it. Offline runs sync later with `wandb sync <run_dir>/wandb/offline-run-*`
     offline: Optional[bool] = None
+    #: wandb entity
     entity: Optional[str] = None
+    #: wandb group
     group: Optional[str] = None
+    #: wandb tags
     tags: List[str] = field(default_factory=list)
-    # log mask overlay images of the first validation batch every validation (wandb / tensorboard)
+    #: log mask overlay images of the first validation batch every validation (wandb / tensorboard)
     log_images: bool = True
 
 
@@ -306,45 +436,74 @@ class SimEvalConfig:
     ``sim_eval/*`` at the checkpoint's step. ``overrides``: extra ``key=value`` evaluator arguments;
     ``env``: extra environment variables for it; ``weights_only``: eval checkpoints without optimizer state."""
 
+    #: evaluate checkpoints in the sim during training
     enabled: bool = False
+    #: evaluation interval in steps
     every_n_steps: int = 1000
+    #: evaluate the final checkpoint
     at_end: bool = True
+    #: sim preset (configs/sim/<sim>.yaml)
     sim: str = "pick_cube"
+    #: episodes per evaluation
     trials: int = 20
+    #: sim workers
     workers: int = 2
-    seed: int = 1_000_000  # the evaluator's default: scenes disjoint from those `affordvla.record` draws
+    seed: int = 1_000_000  # first episode seed (the evaluator's default: scenes disjoint from affordvla.record's)
+    #: an evaluation running longer is killed
     timeout_s: float = 1800.0
+    #: evaluations running at once (older ones are queued)
     max_concurrent: int = 1
+    #: the evaluator command (null: python -m affordvla.evaluate)
     command: Optional[List[str]] = None
+    #: extra key=value arguments of the evaluator
     overrides: List[str] = field(default_factory=list)
+    #: extra environment variables for it
     env: Dict[str, str] = field(default_factory=dict)
+    #: evaluation checkpoints without optimizer state
     weights_only: bool = True
 
 
 @dataclass
 class CallbacksConfig:
+    #: write a checkpoint every N steps (null: at validation)
     checkpoint_every_n_steps: Optional[int] = None
+    #: keep checkpoints/last.ckpt
     save_last: bool = True
+    #: checkpoints kept (-1: all)
     save_top_k: int = -1
+    #: log the learning rates
     lr_monitor: bool = True
     sim_eval: SimEvalConfig = field(default_factory=SimEvalConfig)
 
 
 @dataclass
-class RecordSectionConfig:
+class RecordConfig:
+    """Arguments of ``python -m affordvla.record``, and (with ``enabled``) fit's ``record`` section."""
+
+    task: str = option("pick_cube", "sim task (affordvla_sim.tasks.task_names(recordable=True))")
+    episodes: int = option(50, "expert episodes to run (ids 0..N-1)")
+    out: str = option("", "dataset folder (default <project root>/data/<task>)")
+    workers: int = option(2, "simulator worker processes")
+    seed: int = option(0, "episode i draws its scene with seed + i")
+    expert_noise: float = option(0.0, "std of Gaussian noise on the executed translation (the clean expert action "
+                                      "is recorded: DART-style recovery data)")
+    steps_after_success: int = option(3, "frames recorded after the success predicate first holds")
+    keep_failed: bool = option(False, "keep failed expert episodes in the dataset (they are counted either way)")
+    overwrite: bool = option(False, "replace an existing dataset at out whose fingerprint differs")
+    fps: Optional[int] = option(None, "dataset fps (default and only valid value: the task's control_freq, 10)")
+    codec: str = option("av1", "video codec", choices=("av1", "h264"))
+    episode_timeout_s: float = option(300.0, "a worker that finishes no episode for this long is restarted")
+    progress: bool = option(True, "show a tqdm progress bar (stderr)")
+    spec: Dict[str, Any] = option(help="task spec overrides (spec.KEY=VALUE)", default_factory=dict)
+
+
+@dataclass
+class RecordSectionConfig(RecordConfig):
     """Record (or reuse) a built-in sim task's expert dataset before training and train on it
     (``affordvla.record.ensure_dataset``): the dataset is reused when its fingerprint matches these
     settings, re-recorded otherwise, and ``data.sources.0.root`` is pointed at it."""
 
-    enabled: bool = False
-    task: str = "pick_cube"
-    episodes: int = 50
-    out: str = ""  # default <project root>/data/<task>
-    workers: int = 2
-    seed: int = 0
-    expert_noise: float = 0.0
-    codec: str = "av1"
-    spec: Dict[str, Any] = field(default_factory=dict)
+    enabled: bool = option(False, "record (or reuse) the dataset before training and train on it")
 
 
 @dataclass
@@ -352,26 +511,28 @@ class ReportConfig:
     """The run report (``<run_dir>/report``): results vs targets, loss curves, held-out masks,
     a rollout, the config and wall time per phase (affordvla.report)."""
 
+    #: write <run_dir>/report at the end of training
     enabled: bool = False
-    #: held-out frames drawn in masks.png
-    mask_samples: int = 6
     #: targets printed beside the measured values (not asserted)
     targets: Dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
 class FitConfig:
+    #: experiment name (run folders, loggers)
     name: str = "affordvla"
+    #: global seed (model init, data order, noise)
     seed: int = 0
+    #: output folder of the run
     run_dir: str = "runs/default"
-    # resume from this checkpoint (weights, optimizer, LR schedule, RNG, data position, stage, logger run id)
+    #: resume from this checkpoint (weights, optimizer, LR schedule, RNG, data position, stage, logger run id)
     ckpt_path: Optional[str] = None
-    # never | auto: auto resumes from <run_dir>/checkpoints/last.ckpt, else from the newest last.ckpt
-    # of an earlier run of the same name (runs/<name>/*/), else starts fresh
+    #: never | auto: auto resumes from <run_dir>/checkpoints/last.ckpt, else from the newest last.ckpt
+    #: of an earlier run of the same name (runs/<name>/*/), else starts fresh
     resume: str = "never"
-    # check everything that can be checked without training (config, data if present, the model's
-    # shapes and parameter groups on the meta device, the strategy and batch plan), write
-    # <run_dir>/dry_run.json, and exit
+    #: check everything that can be checked without training (config, data if present, the model's
+    #: shapes and parameter groups on the meta device, the strategy and batch plan), write
+    #: <run_dir>/dry_run.json, and exit
     dry_run: bool = False
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     affordance_head: AffordanceHeadConfig = field(default_factory=AffordanceHeadConfig)

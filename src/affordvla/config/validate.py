@@ -10,6 +10,7 @@ from pathlib import Path
 from omegaconf import DictConfig
 
 from affordvla.data.datamodule import DATASETS
+from affordvla.errors import ConfigError
 from affordvla.models.affordance_source import AFFORDANCE_SOURCES, build_affordance_source
 from affordvla.models.pooling import POOLING
 from affordvla.models.vision_input import VisionInputSpec
@@ -18,10 +19,6 @@ from affordvla.training.schedule import TrainingSchedule
 DTYPES = ("float32", "bfloat16", "float16")
 ATTN = ("eager", "sdpa", "flash_attention_2")
 LOGGERS = ("csv", "tensorboard", "wandb", "none")
-
-
-class ConfigError(ValueError):
-    """An inconsistent or invalid configuration."""
 
 
 def _choice(key: str, value: str, valid) -> None:

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from affordvla.errors import InputError
 
-class DatasetFormatError(ValueError):
+
+class DatasetFormatError(InputError):
     """A dataset on disk (or a value handed to the writer) does not follow the LeRobot format.
 
     Messages name the file, the episode/frame where relevant, and what would fix it.

@@ -1,0 +1,16 @@
+"""The project's error classes for bad input (no imports: every layer may raise them).
+
+Every command exits with code 2 on an :class:`InputError`, before any expensive work, printing the
+message, which names the file, key or value and what would fix it (:mod:`affordvla.cli`).
+"""
+
+from __future__ import annotations
+
+
+class InputError(ValueError):
+    """Bad input to a command: a config key or value, an argument, or a data file."""
+
+
+class ConfigError(InputError):
+    """An unknown key, a value of the wrong type or outside its choices, a missing required key,
+    or an inconsistent combination of keys, in any command's config or command line."""
