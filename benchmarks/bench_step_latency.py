@@ -55,10 +55,10 @@ _HERE = Path(__file__).resolve().parent
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from affordvla.build import build_policy  # noqa: E402
+from affordvla.models.build import build_policy  # noqa: E402
 from affordvla.config.validate import validate  # noqa: E402
 from affordvla.data.datamodule import build_datamodule  # noqa: E402
-from affordvla.fit import compose_config  # noqa: E402
+from affordvla.training.fit import compose_config  # noqa: E402
 from affordvla.training.optim import build_optimizer  # noqa: E402
 from affordvla.training.module import joint_loss  # noqa: E402
 from affordvla.utils.io import atomic_write_text  # noqa: E402

@@ -56,7 +56,7 @@ def _no_distributed_env_leaks():
 
 @pytest.fixture
 def compose():
-    from affordvla.fit import compose_config
+    from affordvla.training.fit import compose_config
 
     def _compose(*overrides: str, scale: bool = True):
         return compose_config([*(TEST_SCALE if scale else []), *overrides])
@@ -66,7 +66,7 @@ def compose():
 
 def require_sim_python():
     """The sim venv's python (``make sim-venv``); a missing one fails under CI and skips elsewhere."""
-    from affordvla.sim.workers import sim_python
+    from affordvla.evaluation.workers import sim_python
 
     try:
         return sim_python()
@@ -80,7 +80,7 @@ def require_sim_python():
 def tiny_checkpoint(tmp_path_factory):
     """A real checkpoint of the tiny full model (2 steps on synthetic data, 8-dim state, 7-dim
     action: the built-in task's spaces), shared by the serving and evaluation tests."""
-    from affordvla.fit import compose_config, run
+    from affordvla.training.fit import compose_config, run
 
     run_dir = tmp_path_factory.mktemp("tiny_run")
     cfg = compose_config([*TEST_SCALE, "experiment=synthetic_afford_vla", "trainer.max_steps=2",

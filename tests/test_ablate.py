@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 from omegaconf import OmegaConf
 
-from affordvla import ablate as A
-from affordvla import tables as T
+from affordvla.ablation import ablate as A
+from affordvla.reporting import tables as T
 from affordvla.config.store import experiment_files
 from affordvla.utils.stats import wilson_interval
 
@@ -245,7 +245,7 @@ def test_presets_produce_valid_configs_for_every_row_of_every_table(tmp_path, mo
     """tiny and paper (with stand-in weights / dataset folders): every row composes and validates;
     affordance=none rows keep their one-stage schedule, two-stage rows get the paper's 4K warmup."""
     from affordvla.config.validate import validate
-    from affordvla.fit import compose_config
+    from affordvla.training.fit import compose_config
 
     (tmp_path / "w").mkdir()
     monkeypatch.setenv("AFFORDVLA_QWEN3VL_4B", str(tmp_path / "w"))
@@ -437,11 +437,11 @@ def test_ablate_with_real_sim_evaluation(tmp_path, capsys):
 
 def test_paper_preset_agrees_with_the_libero_experiment(compose):
     """configs/ablate/paper.yaml repeats experiments/libero_afford_vla.yaml as overrides: keep them in step."""
-    from affordvla.ablate import load_preset
+    from affordvla.ablation.ablate import load_preset
 
     exp = compose("experiment=libero_afford_vla", scale=False)
     preset = load_preset("paper")
-    from affordvla.ablate import preset_overrides
+    from affordvla.ablation.ablate import preset_overrides
 
     row = compose("experiment=ablation_pooling_topk_st", *preset_overrides(preset, "ablation_pooling_topk_st"), scale=False)
     for key in ("backbone.preset", "pooling.k", "pooling.tau", "affordance_head.num_queries", "action_head.num_layers",
@@ -456,7 +456,7 @@ def test_paper_preset_agrees_with_the_libero_experiment(compose):
 def test_cpu_preset_is_the_demo(compose):
     """configs/ablate/cpu.yaml (make reproduce-cpu) repeats experiments/quickstart.yaml as overrides:
     its top-k ST row is the demo's model, data, schedule, steps and evaluation; every row composes."""
-    from affordvla.ablate import load_preset, preset_overrides
+    from affordvla.ablation.ablate import load_preset, preset_overrides
     from affordvla.config.validate import validate
 
     demo = compose("experiment=quickstart", scale=False)

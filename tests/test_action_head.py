@@ -355,7 +355,7 @@ def test_adaln_zero_block_starts_as_identity_and_both_forms_train():
 
 
 def test_old_checkpoint_configs_rebuild_the_adaln_zero_block():
-    from affordvla.checkpoint import stored_config
+    from affordvla.inference.checkpoint import stored_config
 
     assert stored_config({"action_head": {"hidden_dim": 64}}).action_head.block == "adaln_zero"
     assert stored_config({"action_head": {"block": "groot"}}).action_head.block == "groot"

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from affordvla import annotate as annotate_mod
-from affordvla.annotate import AnnotateConfig, annotate, main, parse_args
+from affordvla.data import annotate as annotate_mod
+from affordvla.data.annotate import AnnotateConfig, annotate, main, parse_args
 from affordvla.data.lerobot import LeRobotReader, LeRobotWriter
 from affordvla.data.synthetic import SyntheticAffordanceDataset
 from affordvla.segmenters import SEGMENTERS

@@ -12,7 +12,8 @@ from omegaconf import OmegaConf
 
 from affordvla.config.schema import FitConfig
 from affordvla.config.store import experiment_files
-from affordvla.config.validate import ConfigError, validate
+from affordvla.errors import ConfigError
+from affordvla.config.validate import validate
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -96,7 +97,7 @@ def test_unknown_key_inside_a_yaml_file_fails(tmp_path, monkeypatch):
     """A typo inside a group file (not only on the command line) is rejected by the schema."""
     import shutil
 
-    from affordvla.fit import compose_config
+    from affordvla.training.fit import compose_config
 
     for sub in ("configs", "experiments", "ablations"):
         shutil.copytree(ROOT / sub, tmp_path / sub)

@@ -17,8 +17,9 @@ import lightning as L
 import pytest
 import torch
 
-from affordvla.checkpoint import checkpoint_config, load_policy, read_checkpoint
-from affordvla.config.validate import ConfigError, validate
+from affordvla.inference.checkpoint import checkpoint_config, load_policy, read_checkpoint
+from affordvla.errors import ConfigError
+from affordvla.config.validate import validate
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "TORCH_EXTENSIONS_DIR": str(ROOT / ".cache" / "torch_extensions"),
@@ -71,7 +72,7 @@ def test_two_process_zero2_trains_shards_and_consolidates(two_process_run):
 def test_frozen_parts_stay_exactly_frozen_under_zero2(two_process_run):
     """ZeRO fills the gradients of frozen parameters with zeros; with AdamW's weight decay they would
     drift during stage 1. Their LR is 0 in the stage that freezes them, so they are bit-identical."""
-    from affordvla.build import build_policy
+    from affordvla.models.build import build_policy
     from affordvla.data.datamodule import build_datamodule
 
     run, _ = two_process_run
@@ -152,7 +153,7 @@ def test_slurm_environment_is_lightnings_own(compose, tmp_path, monkeypatch):
     """Under srun, Lightning's SLURMEnvironment supplies ranks and the master address to our strategy."""
     from lightning.fabric.plugins.environments import SLURMEnvironment
 
-    from affordvla.build import build_trainer
+    from affordvla.training.trainer import build_trainer
 
     # Lightning's SLURMEnvironment writes MASTER_ADDR/PORT into os.environ: register them with
     # monkeypatch so they are removed again (a leaked MASTER_ADDR=node7 hangs later DDP tests)

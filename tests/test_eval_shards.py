@@ -8,7 +8,8 @@ import shutil
 import pytest
 
 from affordvla.errors import ConfigError as EvalConfigError
-from affordvla.evaluate import compose_eval_config, main, parse_shard, validate
+from affordvla.evaluation.runner import compose_eval_config, main, validate
+from affordvla.evaluation.shards import parse_shard
 from tests.conftest import require_sim_python
 
 SUMMARY_KEYS = ("episodes", "successes", "success_rate", "success_ci95", "per_task", "lost_episodes", "seeds",

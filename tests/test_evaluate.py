@@ -10,7 +10,9 @@ import time
 import numpy as np
 import pytest
 
-from affordvla.evaluate import compose_eval_config, main, markdown, summarise, validate, wilson_interval
+from affordvla.evaluation.runner import compose_eval_config, main, validate
+from affordvla.evaluation.summary import markdown, summarise
+from affordvla.utils.stats import wilson_interval
 from tests.conftest import require_sim_python
 
 
@@ -83,7 +85,7 @@ def test_config_errors_exit_2_before_any_work(args, needle, capsys):
 
 
 def test_checkpoint_mismatch_is_caught(tiny_checkpoint):
-    from affordvla.checkpoint import checkpoint_config, read_checkpoint
+    from affordvla.inference.checkpoint import checkpoint_config, read_checkpoint
     from affordvla.errors import ConfigError as EvalConfigError
 
     pcfg = checkpoint_config(read_checkpoint(tiny_checkpoint))
@@ -133,8 +135,8 @@ def test_evaluate_a_checkpoint_end_to_end(tiny_checkpoint, tmp_path, capsys, mon
 def _pool_run(tmp_path, tiny_checkpoint, action, **pool_kw):
     """Run 3 eval episodes in one worker; `action(pid)` is applied to the worker once its first
     episode has finished."""
-    from affordvla.serve import server_from_checkpoint
-    from affordvla.sim.workers import EpisodeJob, WorkerPool
+    from affordvla.inference.server import server_from_checkpoint
+    from affordvla.evaluation.workers import EpisodeJob, WorkerPool
 
     python = require_sim_python()
     out = tmp_path / "pool"
@@ -185,7 +187,7 @@ def test_hard_pooling_rollouts_with_varying_selection_sizes(tmp_path_factory):
     require_sim_python()
     import torch
 
-    from affordvla.fit import compose_config, run
+    from affordvla.training.fit import compose_config, run
     from tests.conftest import TEST_SCALE
 
     run_dir = tmp_path_factory.mktemp("hard_run")

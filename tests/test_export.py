@@ -9,7 +9,7 @@ from pathlib import Path
 
 import torch
 
-from affordvla.checkpoint import checkpoint_summary, export_policy, is_checkpoint, load_policy
+from affordvla.inference.checkpoint import checkpoint_summary, export_policy, is_checkpoint, load_policy
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -8,8 +8,8 @@ import copy
 import pytest
 import torch
 
-from affordvla.build import build_backbone
-from affordvla.fit import compose_config
+from affordvla.models.build import build_backbone
+from affordvla.training.fit import compose_config
 from affordvla.models.fused_vision import fuse_vision_encoder, is_fused
 
 

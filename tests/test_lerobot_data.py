@@ -13,7 +13,8 @@ import pytest
 import torch
 from PIL import Image
 
-from affordvla.config.validate import ConfigError, validate
+from affordvla.errors import ConfigError
+from affordvla.config.validate import validate
 from affordvla.data.datamodule import build_datamodule
 from affordvla.data.lerobot import DatasetFormatError, LeRobotReader, LeRobotWriter, add_string_columns
 from affordvla.data.lerobot_dataset import split_episodes
@@ -114,8 +115,8 @@ def test_stats_from_meta_or_computed(compose, dataset):
 
 
 def test_fit_trains_on_a_lerobot_dataset(compose, dataset, tmp_path):
-    from affordvla.checkpoint import read_checkpoint
-    from affordvla.fit import run
+    from affordvla.inference.checkpoint import read_checkpoint
+    from affordvla.training.fit import run
 
     cfg = compose(*lerobot_overrides(dataset), "trainer.max_steps=3", "trainer.val_check_interval=3", "logger=none")
     result = run(cfg, tmp_path)
@@ -216,7 +217,7 @@ def test_validate_cli(dataset, tmp_path):
 def test_convert_episode_folders(tmp_path):
     import h5py
 
-    from affordvla.convert import main
+    from affordvla.data.convert import main
 
     src = tmp_path / "raw"
     rng = np.random.default_rng(0)

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from affordvla.annotate import main as annotate
+from affordvla.data.annotate import main as annotate
 from affordvla.data.lerobot import LeRobotReader
 from affordvla.segmenters.model import build_tiny_clipseg
 
@@ -45,7 +45,7 @@ def test_annotated_fixture_has_mask_columns_and_files(annotated):
 
 
 def test_annotated_fixture_trains_with_fit(compose, annotated, tmp_path):
-    from affordvla.fit import run
+    from affordvla.training.fit import run
 
     cfg = compose(
         "data=lerobot",

@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 
 from affordvla.errors import ConfigError as EvalConfigError
-from affordvla.evaluate import compose_eval_config, main, suite_plan, validate
+from affordvla.evaluation.runner import compose_eval_config, main, suite_plan, validate
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 
 
 def require_libero_python():
     """The LIBERO venv's python; a missing one fails under CI and skips elsewhere."""
-    from affordvla.sim.workers import sim_python
+    from affordvla.evaluation.workers import sim_python
 
     try:
         return sim_python("libero")
@@ -30,7 +30,7 @@ def require_libero_python():
 
 
 def _in_libero_venv(code: str, timeout: float = 240) -> str:
-    from affordvla.sim.workers import sim_env
+    from affordvla.evaluation.workers import sim_env
 
     proc = subprocess.run([str(require_libero_python()), "-c", textwrap.dedent(code)], env=sim_env(),
                           capture_output=True, text=True, timeout=timeout)
@@ -95,7 +95,7 @@ def test_worker_resize_matches_the_training_loader():
 
 
 def test_missing_libero_venv_is_a_clear_error(tmp_path, monkeypatch, capsys):
-    from affordvla.sim.workers import sim_python
+    from affordvla.evaluation.workers import sim_python
 
     monkeypatch.setenv("AFFORDVLA_LIBERO_PYTHON", str(tmp_path / "no-venv" / "bin" / "python"))
     with pytest.raises(FileNotFoundError, match="bash tools/setup_libero_venv.sh"):
@@ -192,7 +192,7 @@ def test_one_real_episode_per_suite(tiny_checkpoint, tmp_path, capsys):
     assert "Afford-VLA (paper)" in md and "97.8" in md and "Ours (this repo)" in md
     tex = (out / "table.tex").read_text()
     assert r"\toprule" in tex and r"\bottomrule" in tex and "97.8" in tex
-    from affordvla.tables import main as tables_main
+    from affordvla.reporting.tables import main as tables_main
 
     assert tables_main([f"results=[{out}]", "format=latex", f"out={tmp_path / 't.tex'}"]) == 0
     assert (tmp_path / "t.tex").read_text().count(r"\begin{tabular}") >= 1

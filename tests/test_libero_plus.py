@@ -10,7 +10,7 @@ import textwrap
 import pytest
 
 from affordvla.errors import ConfigError as EvalConfigError
-from affordvla.evaluate import compose_eval_config, main, select_plus_tasks, validate
+from affordvla.evaluation.runner import compose_eval_config, main, select_plus_tasks, validate
 from affordvla_sim.tasks.libero_plus import (ASSETS_FIX, CATEGORIES, base_name, category_key, classify,
                                              libero_language, load_classification)
 from tests.test_libero import require_libero_python
@@ -95,7 +95,7 @@ def test_protocol_is_liberos_per_suite():
 def test_builtin_rules_cover_the_package_and_a_file_wins(tmp_path):
     """Every one of the 10,030 tasks gets exactly one category; a task_classification.json (here
     written from the rules, one task changed) takes precedence and is recorded as the source."""
-    from affordvla.sim.workers import sim_env
+    from affordvla.evaluation.workers import sim_env
 
     python = require_libero_python()
     code = textwrap.dedent(f"""

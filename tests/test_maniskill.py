@@ -39,7 +39,7 @@ def require_maniskill_python() -> Path:
 
 
 def _env(**extra: str) -> dict[str, str]:
-    from affordvla.sim.workers import sim_env
+    from affordvla.evaluation.workers import sim_env
 
     env = sim_env()
     env.update(extra)
@@ -84,8 +84,8 @@ def test_bridge_plan_specs_and_registry_need_no_maniskill():
 
 
 def test_sim_configs_route_to_the_maniskill_venv(tiny_checkpoint):
-    from affordvla.checkpoint import checkpoint_config, read_checkpoint
-    from affordvla.evaluate import compose_eval_config, validate
+    from affordvla.inference.checkpoint import checkpoint_config, read_checkpoint
+    from affordvla.evaluation.runner import compose_eval_config, validate
 
     cfg = compose_eval_config(["checkpoint=x", "sim=simpler_bridge"])
     validate(cfg)
@@ -195,7 +195,7 @@ def test_bridge_worker_without_assets_fails_at_start_with_the_clear_error(tmp_pa
 
 
 def test_worker_runs_a_pickcube_episode_against_the_policy_server(tiny_checkpoint, tmp_path):
-    from affordvla.serve import server_from_checkpoint
+    from affordvla.inference.server import server_from_checkpoint
 
     python = require_maniskill_python()
     assert python.exists()
@@ -233,8 +233,8 @@ def test_worker_runs_a_pickcube_episode_against_the_policy_server(tiny_checkpoin
 def test_simpler_results_render_the_papers_simplerenv_table():
     """The SimplerEnv columns come from the episodes' ManiSkill env ids (render check on counts;
     the Bridge episodes themselves need the hub assets)."""
-    from affordvla.evaluate import benchmark_entries
-    from affordvla.tables import simpler_table
+    from affordvla.evaluation.summary import benchmark_entries
+    from affordvla.reporting.tables import simpler_table
 
     envs = ["PutSpoonOnTableClothInScene-v1", "PutCarrotOnPlateInScene-v1", "StackGreenCubeOnYellowCubeBakedTexInScene-v1"]
     episodes = [{"id": i, "env_id": envs[i % 3]} for i in range(6)]

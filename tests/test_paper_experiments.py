@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from affordvla.fit import run
+from affordvla.training.fit import run
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURE = ROOT / "tests" / "data" / "lerobot_fixtures" / "v30_lerobot"
@@ -64,7 +64,7 @@ def test_dry_run_checks_the_data_when_it_is_there(compose, tmp_path):
 
 
 def test_dry_run_still_fails_on_a_real_config_error(compose, tmp_path):
-    from affordvla.config.validate import ConfigError
+    from affordvla.errors import ConfigError
 
     cfg = compose("experiment=libero_afford_vla", "dry_run=true", "pooling.k=1000", scale=False)
     with pytest.raises(ConfigError, match="pooling.k=1000"):
@@ -73,7 +73,7 @@ def test_dry_run_still_fails_on_a_real_config_error(compose, tmp_path):
 
 def test_every_gpu_scale_experiment_gets_a_dry_run():
     from affordvla.config.store import experiment_files
-    from affordvla.fit import compose_config
+    from affordvla.training.fit import compose_config
     from tests.test_training import PAPER_SCALE
 
     assert PAPER_SCALE == set(PAPER)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from affordvla.build import build_policy
+from affordvla.models.build import build_policy
 from affordvla.config.validate import validate
 from affordvla.data.datamodule import build_datamodule
 from affordvla.data.normalize import KeyNormalizer
@@ -139,7 +139,7 @@ def test_bf16_backbone_meets_fp32_heads(compose):
 
 
 def test_training_bf16_vlm_weights_is_rejected(compose):
-    from affordvla.config.validate import ConfigError
+    from affordvla.errors import ConfigError
 
     with pytest.raises(ConfigError, match="no fp32 master copy"):
         validate(compose("backbone.dtype=bfloat16"))

@@ -31,7 +31,7 @@ def test_quickstart_config_is_the_full_model_on_the_builtin_task(compose):
 
 def test_shortened_demo_end_to_end(tmp_path, capsys):
     require_sim_python()
-    from affordvla.fit import compose_config, run
+    from affordvla.training.fit import compose_config, run
 
     data = tmp_path / "pick_cube"
     cfg = compose_config([
@@ -65,7 +65,7 @@ def test_shortened_demo_end_to_end(tmp_path, capsys):
     csv_text = (tmp_path / "run" / "logs" / "metrics.csv").read_text()
     assert "sim_eval/success_rate" in csv_text.splitlines()[0]
     # the training data really is the recording, and a second run reuses it
-    from affordvla.record import ensure_dataset
+    from affordvla.data.record import ensure_dataset
 
     capsys.readouterr()
     rec = {k: v for k, v in cfg.record.items() if k != "enabled"}

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from affordvla import record as rec
+from affordvla.data import record as rec
 from affordvla.data.lerobot import LeRobotReader
 from tests.conftest import require_sim_python
 
@@ -65,7 +65,7 @@ def test_record_writes_a_valid_lerobot_dataset(recorded):
 
 def test_recorded_dataset_loads_with_masks_and_trains(recorded, compose, tmp_path):
     from affordvla.data.datamodule import build_datamodule
-    from affordvla.fit import run
+    from affordvla.training.fit import run
 
     out, _ = recorded
     cfg = compose("data=pick_cube", f"data.sources.0.root={out}", "data.val_fraction=0.25",
@@ -124,18 +124,18 @@ def test_ensure_dataset_regenerates_a_mismatch_and_drops_failed_episodes(recorde
     (["codec=mpeg2"], "codec='mpeg2'"),
 ])
 def test_config_errors_exit_2_before_any_worker(args, message, tmp_path, monkeypatch, capsys):
-    import affordvla.sim
+    import affordvla.evaluation.workers
 
-    monkeypatch.setattr(affordvla.sim, "WorkerPool", lambda *a, **k: pytest.fail("a worker pool was started"))
+    monkeypatch.setattr(affordvla.evaluation.workers, "WorkerPool", lambda *a, **k: pytest.fail("a worker pool was started"))
     assert rec.main([f"out={tmp_path / 'ds'}", *args]) == 2
     assert message in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
 
 
 def test_existing_folder_of_other_data_is_never_replaced(tmp_path, monkeypatch, capsys):
-    import affordvla.sim
+    import affordvla.evaluation.workers
 
-    monkeypatch.setattr(affordvla.sim, "WorkerPool", lambda *a, **k: pytest.fail("a worker pool was started"))
+    monkeypatch.setattr(affordvla.evaluation.workers, "WorkerPool", lambda *a, **k: pytest.fail("a worker pool was started"))
     (tmp_path / "ds").mkdir()
     (tmp_path / "ds" / "notes.txt").write_text("mine")
     assert rec.main([f"out={tmp_path / 'ds'}", "overwrite=true"]) == 2

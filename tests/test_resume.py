@@ -16,9 +16,11 @@ import lightning as L
 import pytest
 import torch
 
-from affordvla.build import build_policy, build_trainer, checkpoint_meta
-from affordvla.checkpoint import read_checkpoint
-from affordvla.config.validate import ConfigError, validate
+from affordvla.models.build import build_policy, checkpoint_meta
+from affordvla.training.trainer import build_trainer
+from affordvla.inference.checkpoint import read_checkpoint
+from affordvla.errors import ConfigError
+from affordvla.config.validate import validate
 from affordvla.data.datamodule import build_datamodule
 from affordvla.data.sampler import ResumableDataLoader, ResumableSampler
 from affordvla.training.module import AffordVLAModule

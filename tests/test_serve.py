@@ -58,7 +58,7 @@ def test_unsafe_or_malformed_messages_are_refused():
 # ---- the server ---------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def served(tiny_checkpoint):
-    from affordvla.serve import server_from_checkpoint
+    from affordvla.inference.server import server_from_checkpoint
 
     server = server_from_checkpoint(tiny_checkpoint, port=0, seed=7, max_request_bytes=2 * 1024 * 1024)
     server.start()
@@ -67,7 +67,7 @@ def served(tiny_checkpoint):
 
 
 def test_metadata_on_connect_describes_the_checkpoint(served, tiny_checkpoint):
-    from affordvla.checkpoint import checkpoint_config, read_checkpoint
+    from affordvla.inference.checkpoint import checkpoint_config, read_checkpoint
 
     cfg = checkpoint_config(read_checkpoint(tiny_checkpoint))
     with PolicyClient(served.url) as client:
@@ -80,7 +80,7 @@ def test_metadata_on_connect_describes_the_checkpoint(served, tiny_checkpoint):
 
 def test_actions_equal_the_in_process_policy_in_env_units(served, tiny_checkpoint):
     """The served chunk is predict_action's, un-normalised, for the same noise seed."""
-    from affordvla.checkpoint import load_policy
+    from affordvla.inference.checkpoint import load_policy
 
     policy, _ = load_policy(tiny_checkpoint)
     obs = _obs()
@@ -199,7 +199,7 @@ def test_serve_cli_binds_localhost_and_answers(tiny_checkpoint):
     ([], "checkpoint is required"),
 ])
 def test_serve_cli_bad_arguments_exit_2(args, needle, capsys):
-    from affordvla.serve import main
+    from affordvla.inference.server import main
 
     assert main(args) == 2
     assert needle in capsys.readouterr().err

@@ -16,9 +16,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from affordvla.build import build_callbacks, build_policy, build_trainer, checkpoint_meta
-from affordvla.checkpoint import read_checkpoint
-from affordvla.config.validate import ConfigError, validate
+from affordvla.training.trainer import build_callbacks, build_trainer
+from affordvla.models.build import build_policy, checkpoint_meta
+from affordvla.inference.checkpoint import read_checkpoint
+from affordvla.errors import ConfigError
+from affordvla.config.validate import validate
 from affordvla.data.datamodule import build_datamodule
 from affordvla.training.module import AffordVLAModule
 from affordvla.training.sim_eval import SimEvalCallback, SimEvalWarning, _Eval, guarded_argv

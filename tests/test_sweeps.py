@@ -11,10 +11,10 @@ from pathlib import Path
 import pytest
 import yaml
 
-from affordvla import sweep as S
-from affordvla.ablate import load_preset, preset_overrides
+from affordvla.ablation import sweep as S
+from affordvla.ablation.ablate import load_preset, preset_overrides
 from affordvla.config.store import experiment_files
-from affordvla.tables import ABLATIONS
+from affordvla.reporting.tables import ABLATIONS
 
 ROOT = Path(__file__).resolve().parents[1]
 TABLES = list(ABLATIONS)
@@ -87,7 +87,7 @@ def test_every_sweep_run_composes_and_validates_with_the_preset(preset, paper_en
     the last run of the last sweep (seed 2) too; every other run is checked to be the same
     overrides with its own seed."""
     from affordvla.config.validate import validate
-    from affordvla.fit import compose_config
+    from affordvla.training.fit import compose_config
 
     p = load_preset(preset)
     for table, path in SWEEP_FILES.items():

@@ -11,12 +11,13 @@ import pytest
 import torch
 import yaml
 
-from affordvla.build import build_policy, build_trainer, checkpoint_meta
-from affordvla.checkpoint import load_policy, read_checkpoint
+from affordvla.models.build import build_policy, checkpoint_meta
+from affordvla.training.trainer import build_trainer
+from affordvla.inference.checkpoint import load_policy, read_checkpoint
 from affordvla.config.store import experiment_files
 from affordvla.config.validate import validate
 from affordvla.data.datamodule import build_datamodule
-from affordvla.fit import run
+from affordvla.training.fit import run
 from affordvla.training.module import AffordVLAModule
 
 

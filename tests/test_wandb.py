@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from affordvla.checkpoint import read_checkpoint
+from affordvla.inference.checkpoint import read_checkpoint
 from affordvla.training.resume import RUN_KEY
 from affordvla.utils.wandb_offline import offline_runs, read_run
 
@@ -73,7 +73,7 @@ def test_checkpoint_stores_the_run_id_and_resume_continues_that_run(wandb_run, t
 
 
 def test_online_only_when_logged_in(monkeypatch, tmp_path):
-    from affordvla.build import wandb_logged_in
+    from affordvla.training.trainer import wandb_logged_in
 
     monkeypatch.delenv("WANDB_API_KEY", raising=False)
     monkeypatch.setenv("NETRC", str(tmp_path / "netrc"))

@@ -23,8 +23,7 @@ class ConsolidateConfig:
 
 
 def consolidate_checkpoint(cfg: ConsolidateConfig) -> int:
-    from affordvla.checkpoint import consolidated_path, read_checkpoint
-    from affordvla.training.strategies import consolidate, is_deepspeed_checkpoint
+    from affordvla.inference.checkpoint import consolidate, consolidated_path, is_deepspeed_checkpoint, read_checkpoint
 
     folder = Path(cfg.checkpoint)
     if not is_deepspeed_checkpoint(folder):

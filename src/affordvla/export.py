@@ -24,7 +24,7 @@ class ExportConfig:
 def export(cfg: ExportConfig) -> int:
     if not Path(cfg.checkpoint).exists():
         raise ConfigError(f"checkpoint={cfg.checkpoint!r} does not exist (a .ckpt written by affordvla.fit)")
-    from affordvla.checkpoint import export_policy, load_policy
+    from affordvla.inference.checkpoint import export_policy, load_policy
 
     out = export_policy(cfg.checkpoint, cfg.out)
     policy, loaded = load_policy(out)  # the folder must load back

@@ -11,7 +11,7 @@ import sys
 
 from affordvla.config.validate import validate
 from affordvla import cli
-from affordvla.fit import compose_config, fit_command
+from affordvla.training.fit import compose_config, fit_command
 
 
 def check(overrides: list[str]) -> str:

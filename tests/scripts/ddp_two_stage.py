@@ -9,10 +9,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from conftest import TEST_SCALE  # noqa: E402
 
-from affordvla.build import build_policy, build_trainer, checkpoint_meta  # noqa: E402
+from affordvla.models.build import build_policy, checkpoint_meta
+from affordvla.training.trainer import build_trainer
 from affordvla.config.validate import validate  # noqa: E402
 from affordvla.data.datamodule import build_datamodule  # noqa: E402
-from affordvla.fit import compose_config  # noqa: E402
+from affordvla.training.fit import compose_config  # noqa: E402
 from affordvla.training.module import AffordVLAModule  # noqa: E402
 
 cfg = compose_config([*TEST_SCALE, "schedule=two_stage", "schedule.stages.0.fraction=null", "schedule.stages.0.steps=2",

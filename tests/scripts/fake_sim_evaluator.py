@@ -59,7 +59,7 @@ def main(argv: list[str]) -> int:
                                                       "episodes": 4}))
         return 0
 
-    from affordvla.checkpoint import read_checkpoint
+    from affordvla.inference.checkpoint import read_checkpoint
 
     t0 = time.monotonic()
     ckpt = read_checkpoint(args["checkpoint"])

@@ -13,7 +13,7 @@ from affordvla.data.datamodule import DATASETS
 from affordvla.errors import ConfigError
 from affordvla.models.affordance_source import AFFORDANCE_SOURCES, build_affordance_source
 from affordvla.models.pooling import POOLING
-from affordvla.models.vision_input import VisionInputSpec
+from affordvla.models.build import vision_spec
 from affordvla.training.schedule import TrainingSchedule
 
 DTYPES = ("float32", "bfloat16", "float16")
@@ -24,21 +24,6 @@ LOGGERS = ("csv", "tensorboard", "wandb", "none")
 def _choice(key: str, value: str, valid) -> None:
     if value not in valid:
         raise ConfigError(f"{key}={value!r} is not a valid choice; valid choices: {', '.join(map(str, valid))}")
-
-
-def vision_spec(cfg: DictConfig) -> VisionInputSpec:
-    bb = cfg.backbone
-    try:
-        return VisionInputSpec(
-            resize_to=tuple(bb.image.resize_to),
-            patch_size=bb.patch_size,
-            merge_size=bb.spatial_merge_size,
-            temporal_patch_size=bb.temporal_patch_size,
-            image_mean=tuple(bb.image.mean),
-            image_std=tuple(bb.image.std),
-        )
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
 
 
 def validate(cfg: DictConfig, check_data_paths: bool = True) -> TrainingSchedule:

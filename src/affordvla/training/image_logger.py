@@ -24,7 +24,7 @@ class MaskImageLogger(L.Callback):
                                 dataloader_idx: int = 0) -> None:
         if batch_idx != 0 or trainer.sanity_checking or not trainer.is_global_zero or not trainer.loggers:
             return
-        from affordvla.report import mask_grid
+        from affordvla.reporting.figures import mask_grid
 
         try:
             grid = mask_grid(pl_module.policy, batch, self.max_samples)

@@ -14,11 +14,10 @@ import torch
 from torchmetrics.classification import BinaryJaccardIndex
 
 from affordvla.config.schema import OptimConfig
+from affordvla.models.build import CHECKPOINT_KEY
 from affordvla.models.policy import AffordVLAPolicy, PolicyOutput
 from affordvla.training.optim import build_optimizer
 from affordvla.training.schedule import FREEZABLE, Stage, TrainingSchedule
-
-CHECKPOINT_KEY = "affordvla"
 
 
 def _key(view: str) -> str:

@@ -95,33 +95,4 @@ def build_deepspeed_strategy(trainer_cfg) -> AffordDeepSpeedStrategy:
     )
 
 
-def is_deepspeed_checkpoint(path: str | Path) -> bool:
-    path = Path(path)
-    return path.is_dir() and any(path.glob("checkpoint/mp_rank_*_model_states.pt"))
-
-
-def consolidate(checkpoint_dir: str | Path, out: str | Path) -> Path:
-    """One checkpoint file (fp32 ``state_dict`` + all of Lightning's and affordvla's metadata)
-    from a DeepSpeed checkpoint folder, written atomically."""
-    from lightning.pytorch.utilities.deepspeed import convert_zero_checkpoint_to_fp32_state_dict
-
-    checkpoint_dir, out = Path(checkpoint_dir), Path(out)
-    if not is_deepspeed_checkpoint(checkpoint_dir):
-        raise FileNotFoundError(f"{checkpoint_dir} is not a DeepSpeed checkpoint folder (no checkpoint/mp_rank_*_model_states.pt)")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
-    convert_zero_checkpoint_to_fp32_state_dict(str(checkpoint_dir), str(tmp))
-    # the converter keeps DeepSpeed's own bookkeeping (a pickled engine config); drop it so the
-    # file loads with weights_only, and drop the sharded optimizer references
-    ckpt = torch.load(str(tmp), map_location="cpu", weights_only=False)
-    keep = {k: v for k, v in ckpt.items() if k not in ("ds_config", "ds_version", "optimizer_states", "lr_schedulers",
-                                                       "buffer_names", "param_shapes", "frozen_param_shapes",
-                                                       "shared_params", "frozen_param_fragments")}
-    keep["consolidated_from"] = str(checkpoint_dir)
-    torch.save(keep, str(tmp))
-    os.replace(tmp, out)
-    log.info("consolidated %s -> %s", checkpoint_dir, out)
-    return out
-
-
-__all__ = ["AffordDeepSpeedStrategy", "build_deepspeed_strategy", "consolidate", "is_deepspeed_checkpoint"]
+__all__ = ["AffordDeepSpeedStrategy", "build_deepspeed_strategy"]

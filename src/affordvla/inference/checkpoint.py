@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import logging
+import os
 from pathlib import Path
 from typing import Any
 
@@ -10,7 +12,9 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from affordvla.config.schema import FitConfig
-from affordvla.training.module import CHECKPOINT_KEY
+from affordvla.models.build import CHECKPOINT_KEY
+
+log = logging.getLogger("affordvla")
 
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
@@ -29,7 +33,6 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
 
 def consolidated_path(folder: Path) -> Path:
     """The single-file form of a DeepSpeed checkpoint folder, made (atomically) if missing or stale."""
-    from affordvla.training.strategies import consolidate, is_deepspeed_checkpoint
 
     if not is_deepspeed_checkpoint(folder):
         raise FileNotFoundError(f"checkpoint {str(folder)!r} is a folder but not a DeepSpeed checkpoint "
@@ -63,7 +66,7 @@ META_FILE = "affordvla.json"
 
 
 def _policy_from(meta: dict[str, Any], state: dict[str, torch.Tensor], where: str, device):
-    from affordvla.build import build_policy
+    from affordvla.models.build import build_policy
     from affordvla.models.tokenizer import tokenizer_fingerprint
 
     cfg = stored_config(meta["config"])
@@ -110,7 +113,6 @@ def checkpoint_summary(path: str | Path) -> tuple[DictConfig, int]:
 
 def is_checkpoint(path: str | Path) -> bool:
     """A checkpoint file, a DeepSpeed checkpoint folder or an exported policy folder."""
-    from affordvla.training.strategies import is_deepspeed_checkpoint
 
     path = Path(path)
     return path.is_file() or is_deepspeed_checkpoint(path) or (path / SAFETENSORS_FILE).is_file()
@@ -157,3 +159,32 @@ def _json_default(obj):
     if isinstance(obj, torch.Tensor):
         return obj.tolist()
     raise TypeError(f"cannot store {type(obj).__name__} in {META_FILE}")
+
+
+def is_deepspeed_checkpoint(path: str | Path) -> bool:
+    path = Path(path)
+    return path.is_dir() and any(path.glob("checkpoint/mp_rank_*_model_states.pt"))
+
+
+def consolidate(checkpoint_dir: str | Path, out: str | Path) -> Path:
+    """One checkpoint file (fp32 ``state_dict`` + all of Lightning's and affordvla's metadata)
+    from a DeepSpeed checkpoint folder, written atomically."""
+    from lightning.pytorch.utilities.deepspeed import convert_zero_checkpoint_to_fp32_state_dict
+
+    checkpoint_dir, out = Path(checkpoint_dir), Path(out)
+    if not is_deepspeed_checkpoint(checkpoint_dir):
+        raise FileNotFoundError(f"{checkpoint_dir} is not a DeepSpeed checkpoint folder (no checkpoint/mp_rank_*_model_states.pt)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp")
+    convert_zero_checkpoint_to_fp32_state_dict(str(checkpoint_dir), str(tmp))
+    # the converter keeps DeepSpeed's own bookkeeping (a pickled engine config); drop it so the
+    # file loads with weights_only, and drop the sharded optimizer references
+    ckpt = torch.load(str(tmp), map_location="cpu", weights_only=False)
+    keep = {k: v for k, v in ckpt.items() if k not in ("ds_config", "ds_version", "optimizer_states", "lr_schedulers",
+                                                       "buffer_names", "param_shapes", "frozen_param_shapes",
+                                                       "shared_params", "frozen_param_fragments")}
+    keep["consolidated_from"] = str(checkpoint_dir)
+    torch.save(keep, str(tmp))
+    os.replace(tmp, out)
+    log.info("consolidated %s -> %s", checkpoint_dir, out)
+    return out

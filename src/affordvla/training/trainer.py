@@ -1,127 +1,12 @@
-"""Config -> built parts. The only place that turns config names into objects."""
+"""Config -> the Lightning Trainer: loggers, callbacks (checkpoints, exact resume, progress, image
+logging, sim evaluation) and the strategy (DeepSpeed ZeRO on GPU/CPU, DDP)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Any
 
-import torch
 from omegaconf import DictConfig, OmegaConf
-
-from affordvla.config.validate import validate, vision_spec
-from affordvla.data.normalize import Normalizer
-from affordvla.models.action_head import FlowMatchingActionHead
-from affordvla.models.affordance_head import TwoWayAffordanceDecoder
-from affordvla.models.affordance_source import build_affordance_source
-from affordvla.models.backbone import Qwen3VLBackbone, build_qwen3vl_config, load_qwen3vl_local
-from affordvla.models.policy import AffordVLAPolicy
-from affordvla.models.pooling import AffordanceEmbedder, build_pooling
-from affordvla.models.vision_input import check_processor_config
-from affordvla.models.tokenizer import build_offline_tokenizer, load_local_tokenizer, special_token_ids, tokenizer_fingerprint
-
-_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
-
-
-def build_backbone(cfg: DictConfig, num_aff_queries: int) -> Qwen3VLBackbone:
-    bb = cfg.backbone
-    dtype = _DTYPES[bb.dtype]
-    if bb.pretrained_path:
-        check_processor_config(bb.pretrained_path, vision_spec(cfg))
-        tok = load_local_tokenizer(bb.pretrained_path)
-        model = load_qwen3vl_local(bb.pretrained_path, bb.attn_implementation, dtype)
-    else:
-        tok = build_offline_tokenizer(bb.tokenizer_vocab_size)
-        arch = OmegaConf.to_container(bb, resolve=True)
-        qcfg = build_qwen3vl_config(arch, special_token_ids(tok), len(tok))
-        qcfg._attn_implementation = bb.attn_implementation
-        from transformers import Qwen3VLForConditionalGeneration
-
-        model = Qwen3VLForConditionalGeneration(qcfg).to(dtype)
-    if bb.fused_vision:
-        from affordvla.models.fused_vision import fuse_vision_encoder
-
-        fuse_vision_encoder(model.model.visual)
-    if bb.gradient_checkpointing:
-        model.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
-    backbone = Qwen3VLBackbone(model, tok, vision_spec(cfg), num_views=len(cfg.data.views), num_aff_queries=num_aff_queries)
-    always_frozen: list[torch.nn.Parameter] = []
-    if bb.lora.enabled:
-        from peft import LoraConfig, inject_adapter_in_model
-
-        lcfg = LoraConfig(r=bb.lora.r, lora_alpha=bb.lora.alpha, lora_dropout=bb.lora.dropout, target_modules=list(bb.lora.target_modules))
-        inject_adapter_in_model(lcfg, backbone.model.model.language_model)
-        always_frozen += [p for n, p in backbone.model.named_parameters() if "lora_" not in n]
-    if bb.freeze_vision_encoder:
-        always_frozen += list(backbone.visual.parameters())
-    for p in always_frozen:
-        p.requires_grad_(False)
-    backbone.always_frozen_ids = {id(p) for p in always_frozen}
-    return backbone
-
-
-def build_policy(cfg: DictConfig, stats: dict[str, Any]) -> AffordVLAPolicy:
-    """The whole Afford-VLA policy from a validated config and normalisation stats."""
-    source = build_affordance_source(cfg.affordance.source, cfg.affordance.mask_key, cfg.affordance.segmenter)
-    k_aff = cfg.affordance_head.num_queries if source.has_head else 0
-    backbone = build_backbone(cfg, k_aff)
-    head = None
-    if source.has_head:
-        h = cfg.affordance_head
-        head = TwoWayAffordanceDecoder(
-            query_dim=backbone.llm_dim, patch_dim=backbone.vis_dim, dim=h.dim, num_layers=h.num_layers, num_heads=h.num_heads, mlp_dim=h.mlp_dim
-        )
-    embedder = None
-    if source.conditions_action:
-        p = cfg.pooling
-        kwargs = {"hard": dict(threshold=p.threshold), "soft": dict(normalization=p.normalization, tau=p.tau), "topk_st": dict(k=p.k, tau=p.tau)}
-        embedder = AffordanceEmbedder(pooling=build_pooling(p.name, **kwargs.get(p.name, {})), vis_dim=backbone.vis_dim,
-                                      llm_dim=backbone.llm_dim, grid=backbone.vision.grid,
-                                      position_frequencies=p.position_frequencies,
-                                      position_weights=p.position_weights)
-    ah = cfg.action_head
-    action_head = FlowMatchingActionHead(
-        cond_dim=backbone.llm_dim,
-        state_dim=ah.state_dim,
-        action_dim=ah.action_dim,
-        chunk_size=ah.chunk_size,
-        hidden_dim=ah.hidden_dim,
-        num_layers=ah.num_layers,
-        num_heads=ah.num_heads,
-        output_dim=ah.output_dim,
-        num_future_tokens=ah.num_future_tokens,
-        num_inference_steps=ah.num_inference_steps,
-        repeated_diffusion_steps=ah.repeated_diffusion_steps,
-        noise_beta_alpha=ah.noise_beta_alpha,
-        noise_beta_beta=ah.noise_beta_beta,
-        noise_s=ah.noise_s,
-        num_timestep_buckets=ah.num_timestep_buckets,
-        dropout=ah.dropout,
-        block=ah.block,
-    )
-    normalizer = Normalizer.from_stats(stats, cfg.data.normalization)
-    if normalizer.action.dim != ah.action_dim or normalizer.state.dim != ah.state_dim:
-        raise ValueError(
-            f"normalization stats have action dim {normalizer.action.dim} / state dim {normalizer.state.dim}, "
-            f"config action_head.action_dim={ah.action_dim} / state_dim={ah.state_dim}"
-        )
-    return AffordVLAPolicy(
-        backbone=backbone,
-        action_head=action_head,
-        source=source,
-        affordance_head=head,
-        embedder=embedder,
-        normalizer=normalizer,
-        view_names=list(cfg.data.views),
-    )
-
-
-def checkpoint_meta(cfg: DictConfig, policy: AffordVLAPolicy) -> dict[str, Any]:
-    return {
-        "config": OmegaConf.to_container(cfg, resolve=True),
-        "tokenizer_fingerprint": tokenizer_fingerprint(policy.backbone.tokenizer),
-        "view_names": list(policy.view_names),
-        "format_version": 1,
-    }
 
 
 def build_loggers(cfg: DictConfig, run_dir: Path, resume: dict[str, Any] | None = None) -> list:
@@ -263,6 +148,3 @@ def build_trainer(cfg: DictConfig, run_dir: Path, extra_callbacks: tuple = (), c
     )
     kwargs.update(overrides)
     return L.Trainer(**kwargs)
-
-
-__all__ = ["validate", "build_policy", "build_trainer", "checkpoint_meta", "build_backbone"]

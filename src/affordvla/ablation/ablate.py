@@ -1,0 +1,560 @@
+"""``python -m affordvla.ablate table=NAME [preset=tiny] [seeds=[0]] [launch=missing|never|all] [key=value ...]``
+
+Trains, evaluates and tabulates one of the paper's ablation tables (``pooling``,
+``training_strategy``, ``integration``, ``main_ablation``; rows in :data:`affordvla.tables.ABLATIONS`).
+For each row x seed the run folder is ``<runs_dir>/<table>/<experiment>/seed<k>``:
+
+1. a run that finished (``metrics.json`` and ``checkpoints/last.ckpt``) is collected;
+   otherwise, as ``launch`` allows (``missing``: unfinished runs; ``all``: every run, the old
+   folder removed first; ``never``: none), it is trained in a subprocess::
+
+       python -m affordvla.fit experiment=<experiment> seed=<k> run_dir=<dir> <preset overrides> <overrides>
+
+   (log: ``<dir>/ablate_fit.log``; outcome: ``<dir>/ablate.json``);
+2. unless the preset has no sim (``sim: null``), its final checkpoint's sim result is taken from the
+   training callback (``<dir>/sim_eval/results.jsonl``, when it evaluated the same sim and number
+   of episodes), else from an earlier ablate evaluation, else ``python -m affordvla.evaluate`` runs
+   (``evaluate=missing``; ``all`` re-evaluates, ``never`` does not);
+3. the table is written to ``<runs_dir>/<table>/table.md`` and ``table.tex`` (atomic writes),
+   with ``results.json`` (every row x seed), and printed: the paper's design properties and LIBERO
+   number, our success rate pooled over seeds (successes and episodes summed) with its 95% Wilson
+   interval and n, held-out mask IoU and action MSE from ``metrics.json``, and a status. Rows that
+   failed to train or evaluate are marked with the reason, not dropped.
+
+Presets (``preset=NAME`` for ``configs/ablate/NAME.yaml``, or a path to a YAML file) are typed
+(:class:`PresetConfig`): the fit overrides every row gets, extra overrides per schedule and per
+row, the sim, its trials and workers. ``tiny``: minutes-scale CPU runs on the built-in
+``pick_cube`` sim; ``paper``: the paper's settings (LIBERO data, Qwen3-VL-4B, 144K steps on GPU).
+
+Every key is checked before any work (unknown keys and bad values exit 2 naming the key and the
+valid options), and so is the composed config of every run about to be launched. Other keys:
+``runs_dir``, ``trials``/``workers`` (override the preset's), ``rows=[...]`` (a subset, by row key
+or experiment), ``overrides=[...]`` (extra fit overrides), ``dry_run=true`` (print the plan and
+commands only), ``verbose=true`` (stream the subprocesses' output). Exit status: 0 every run
+trained (and evaluated), 1 some failed, 2 invalid arguments or configs.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence
+
+from omegaconf import DictConfig, OmegaConf
+
+from affordvla import cli
+from affordvla.errors import ConfigError
+from affordvla.reporting.tables import ABLATIONS, SeedResult, ablation_table
+from affordvla.utils.io import atomic_write_text
+from affordvla.utils.proc import kill_process_group
+
+LAUNCH = ("missing", "never", "all")
+EVALUATE = ("missing", "never", "all")
+#: evaluation through the training callback: only the final checkpoint (at_end)
+_NEVER_STEPS = 1_000_000_000
+
+
+@dataclass
+class PresetConfig:
+    """A typed ablation preset (``configs/ablate/<name>.yaml``)."""
+
+    description: str = ""
+    #: Hydra overrides for every row's fit, after ``experiment=<row> seed=<k> run_dir=<dir>``
+    fit: List[str] = field(default_factory=list)
+    #: extra overrides for the rows whose experiment file selects this schedule (e.g. two_stage)
+    schedule: Dict[str, List[str]] = field(default_factory=dict)
+    #: extra overrides for one row, by experiment name
+    rows: Dict[str, List[str]] = field(default_factory=dict)
+    #: sim preset (configs/sim/<sim>.yaml) the final checkpoints are evaluated in; null: no sim
+    sim: Optional[str] = None
+    trials: int = 20
+    workers: int = 2
+    eval_seed: int = 1_000_000
+    #: extra ``key=value`` arguments of ``python -m affordvla.evaluate``
+    eval_overrides: List[str] = field(default_factory=list)
+    #: evaluate with the training callback at the end of fit (its result is reused) instead of after it
+    eval_in_fit: bool = False
+    fit_timeout_s: Optional[float] = None
+    eval_timeout_s: Optional[float] = None
+
+
+@dataclass
+class AblateConfig:
+    table: str = cli.option(help="the ablation table to run (affordvla.tables.ABLATIONS)", choices=lambda: list(ABLATIONS))
+    preset: str = cli.option("tiny", "configs/ablate/<preset>.yaml (tiny, cpu, paper) or a path to a preset YAML file")
+    seeds: List[int] = cli.option(help="training seeds per row, e.g. [0,1,2]", default_factory=lambda: [0])
+    launch: str = cli.option("missing", "which runs to train: missing (unfinished), never, all (retrain)", choices=LAUNCH)
+    evaluate: str = cli.option("missing", "which final checkpoints to evaluate in the sim", choices=EVALUATE)
+    runs_dir: str = cli.option("runs/ablate", "run folders go to <runs_dir>/<table>/<experiment>/seed<k>")
+    trials: Optional[int] = cli.option(None, "sim episodes per seed (null: the preset's)")
+    workers: Optional[int] = cli.option(None, "sim workers (null: the preset's)")
+    rows: Optional[List[str]] = cli.option(None, "a subset of the table's rows, by row key or experiment (null: all)")
+    overrides: List[str] = cli.option(help="extra fit overrides for every run, after the preset's (also: every argument after --)",
+                                      default_factory=list)
+    dry_run: bool = cli.option(False, "print the plan and the commands only")
+    verbose: bool = cli.option(False, "stream the subprocesses' output")
+
+
+# ============================================================================ config
+def preset_dir() -> Path:
+    from affordvla.config.store import config_dir
+
+    return config_dir() / "ablate"
+
+
+def presets() -> dict[str, Path]:
+    return {p.stem: p for p in sorted(preset_dir().glob("*.yaml"))}
+
+
+def load_preset(name: str) -> PresetConfig:
+    """A preset by name (configs/ablate/<name>.yaml) or path; typed, checked."""
+    path = Path(name)
+    if not (name.endswith((".yaml", ".yml")) or path.is_file()):
+        known = presets()
+        if name not in known:
+            raise ConfigError(f"preset={name!r} is not a preset; valid: {', '.join(known) or '(none)'} "
+                              f"(configs/ablate/), or a path to a preset YAML file")
+        path = known[name]
+    if not path.is_file():
+        raise ConfigError(f"preset={name!r}: no such file")
+    try:
+        preset: PresetConfig = cli.parse_config(PresetConfig, [], bases=[OmegaConf.load(path)])
+    except ConfigError as exc:
+        raise ConfigError(f"preset {path}: {exc}") from None
+    _check_preset(preset, path)
+    return preset
+
+
+def _check_preset(p: PresetConfig, path: Path) -> None:
+    from affordvla.config.store import config_dir, experiment_files
+
+    where = f"preset {path}"
+    if p.sim is not None:
+        sims = sorted(x.stem for x in (config_dir() / "sim").glob("*.yaml"))
+        if p.sim not in sims:
+            raise ConfigError(f"{where}: sim={p.sim!r} is not a sim preset; valid: {', '.join(sims)} (or null: no sim)")
+    if p.trials < 1:
+        raise ConfigError(f"{where}: trials={p.trials} must be >= 1")
+    if p.workers < 1:
+        raise ConfigError(f"{where}: workers={p.workers} must be >= 1")
+    for key in ("fit_timeout_s", "eval_timeout_s"):
+        v = getattr(p, key)
+        if v is not None and not v > 0:
+            raise ConfigError(f"{where}: {key}={v} must be > 0 (or null: no limit)")
+    known = experiment_files()
+    bad = [r for r in p.rows if r not in known]
+    if bad:
+        raise ConfigError(f"{where}: rows has unknown experiment(s) {bad}; valid: {', '.join(sorted(known))}")
+    schedules = sorted(x.stem for x in (config_dir() / "schedule").glob("*.yaml"))
+    bad = [s for s in p.schedule if s not in schedules]
+    if bad:
+        raise ConfigError(f"{where}: schedule has unknown schedule(s) {bad}; valid: {', '.join(schedules)}")
+    for o in [*p.fit, *(x for v in p.schedule.values() for x in v), *(x for v in p.rows.values() for x in v), *p.eval_overrides]:
+        if "=" not in o:
+            raise ConfigError(f"{where}: override {o!r} is not key=value")
+        key = o.split("=", 1)[0].lstrip("+~")
+        if key in ("experiment", "seed", "run_dir"):
+            raise ConfigError(f"{where}: override {o!r} sets {key}, which ablate sets per run")
+
+
+def parse_args(argv: Sequence[str]) -> AblateConfig:
+    cfg: AblateConfig = cli.parse_config(AblateConfig, argv, passthrough="overrides")
+    if not cfg.seeds:
+        raise ConfigError("seeds=[] is empty; e.g. seeds=[0,1,2]")
+    if len(set(cfg.seeds)) != len(cfg.seeds) or any(s < 0 for s in cfg.seeds):
+        raise ConfigError(f"seeds={cfg.seeds}: distinct non-negative integers")
+    for key in ("trials", "workers"):
+        v = getattr(cfg, key)
+        if v is not None and v < 1:
+            raise ConfigError(f"{key}={v} must be >= 1")
+    table = ABLATIONS[cfg.table]
+    if cfg.rows is not None:
+        valid = [r.key for r in table.rows] + table.experiments
+        bad = [r for r in cfg.rows if r not in valid]
+        if bad or not cfg.rows:
+            raise ConfigError(f"rows={cfg.rows}: table {cfg.table} has rows {', '.join(r.key for r in table.rows)} "
+                              f"(or their experiments {', '.join(table.experiments)})")
+    for o in cfg.overrides:
+        if "=" not in o:
+            raise ConfigError(f"overrides entry {o!r} is not key=value")
+    return cfg
+
+
+def row_schedule(experiment: str) -> str:
+    """The schedule an experiment file selects (``override /schedule: X``), else fit.yaml's default."""
+    from affordvla.config.store import config_dir, experiment_files
+
+    def pick(defaults) -> str | None:
+        for d in defaults or []:
+            if isinstance(d, (dict, DictConfig)):
+                for k, v in d.items():
+                    if str(k).replace("override", "").strip().lstrip("/") == "schedule":
+                        return str(v)
+        return None
+
+    found = pick(OmegaConf.load(experiment_files()[experiment]).get("defaults"))
+    return found or pick(OmegaConf.load(config_dir() / "fit.yaml").get("defaults")) or "two_stage"
+
+
+def preset_overrides(preset: PresetConfig, experiment: str) -> list[str]:
+    """The preset's fit overrides for one row: every row's, its schedule's, its own."""
+    return [*preset.fit, *preset.schedule.get(row_schedule(experiment), []), *preset.rows.get(experiment, [])]
+
+
+# ============================================================================ plan
+@dataclass
+class Job:
+    experiment: str
+    seed: int
+    run_dir: Path
+
+    @property
+    def finished(self) -> bool:
+        # last.ckpt is a folder under DeepSpeed
+        return (self.run_dir / "metrics.json").is_file() and (self.run_dir / "checkpoints" / "last.ckpt").exists()
+
+
+@dataclass
+class Settings:
+    cfg: AblateConfig
+    preset: PresetConfig
+    preset_name: str
+    trials: int
+    workers: int
+
+    @property
+    def sim(self) -> str | None:
+        return self.preset.sim
+
+    def fit_command(self, job: Job) -> list[str]:
+        cmd = [sys.executable, "-m", "affordvla.fit", f"experiment={job.experiment}", f"seed={job.seed}",
+               f"run_dir={job.run_dir}", *preset_overrides(self.preset, job.experiment)]
+        if self.sim and self.preset.eval_in_fit:
+            cmd += ["callbacks.sim_eval.enabled=true", "callbacks.sim_eval.at_end=true",
+                    f"callbacks.sim_eval.every_n_steps={_NEVER_STEPS}", f"callbacks.sim_eval.sim={self.sim}",
+                    f"callbacks.sim_eval.trials={self.trials}", f"callbacks.sim_eval.workers={self.workers}",
+                    f"callbacks.sim_eval.seed={self.preset.eval_seed}"]
+            if self.preset.eval_overrides:
+                cmd.append("callbacks.sim_eval.overrides=[" + ",".join(self.preset.eval_overrides) + "]")
+        return cmd + list(self.cfg.overrides)
+
+    def eval_out(self, job: Job) -> Path:
+        return job.run_dir / "ablate_eval" / f"{self.sim}-n{self.trials}-seed{self.preset.eval_seed}"
+
+    def eval_command(self, job: Job) -> list[str]:
+        return [sys.executable, "-m", "affordvla.evaluate", f"checkpoint={job.run_dir / 'checkpoints' / 'last.ckpt'}",
+                f"sim={self.sim}", f"trials={self.trials}", f"workers={self.workers}",
+                f"seed={self.preset.eval_seed}", f"out={self.eval_out(job)}", "overwrite=true",
+                *self.preset.eval_overrides]
+
+
+def settings_from(cfg: AblateConfig) -> Settings:
+    preset = load_preset(cfg.preset)
+    return Settings(cfg, preset, Path(cfg.preset).stem, cfg.trials or preset.trials, cfg.workers or preset.workers)
+
+
+def jobs_for(cfg: AblateConfig) -> list[Job]:
+    table = ABLATIONS[cfg.table]
+    rows = table.rows if cfg.rows is None else [table.row(r) for r in dict.fromkeys(cfg.rows)]
+    root = Path(cfg.runs_dir).absolute() / cfg.table
+    return [Job(r.experiment, s, root / r.experiment / f"seed{s}") for r in rows for s in cfg.seeds]
+
+
+def check_configs(settings: Settings, jobs: Sequence[Job]) -> None:
+    """Compose and validate every run's fit config (as the subprocess will) before launching any."""
+    from affordvla.errors import ConfigError
+    from affordvla.config.validate import validate
+    from affordvla.training.fit import compose_config
+
+    for job in jobs:
+        overrides = settings.fit_command(job)[3:]
+        try:
+            validate(compose_config(overrides))
+        except ConfigError as exc:
+            raise ConfigError(f"{job.experiment} seed {job.seed}: invalid configuration: {exc}") from None
+        except Exception as exc:  # Hydra / OmegaConf composition errors name the key
+            msg = " ".join(str(exc).split())
+            raise ConfigError(f"{job.experiment} seed {job.seed}: the fit config does not compose: "
+                              f"{type(exc).__name__}: {msg}") from None
+
+
+# ============================================================================ subprocesses
+def _run_logged(cmd: Sequence[str], log_path: Path, timeout_s: float | None, echo: bool) -> tuple[int, bool, float]:
+    """Run ``cmd`` in its own process group, output to ``log_path`` (and the console with ``echo``).
+    Returns (returncode, timed_out, wall seconds); the whole group is killed on timeout or Ctrl-C."""
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ)
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    t0 = time.perf_counter()
+    timed_out = threading.Event()
+    with open(log_path, "wb") as log:
+        log.write(("$ " + shlex.join(cmd) + "\n").encode())
+        log.flush()
+        proc = subprocess.Popen(list(cmd), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
+                                env=env)
+
+        def on_timeout() -> None:
+            timed_out.set()
+            kill_process_group(proc, 5.0)
+
+        timer = threading.Timer(timeout_s, on_timeout) if timeout_s else None
+        if timer:
+            timer.daemon = True
+            timer.start()
+        try:
+            assert proc.stdout is not None
+            for line in proc.stdout:
+                log.write(line)
+                log.flush()
+                if echo:
+                    sys.stdout.write(line.decode("utf-8", errors="replace"))
+                    sys.stdout.flush()
+            rc = proc.wait()
+        except BaseException:
+            kill_process_group(proc, 5.0)
+            raise
+        finally:
+            if timer:
+                timer.cancel()
+    return rc, timed_out.is_set(), time.perf_counter() - t0
+
+
+def failure_reason(log_path: Path, fallback: str) -> str:
+    """The most telling line of a failed run's log: our CLI's error line, else an exception line."""
+    try:
+        lines = [x.strip() for x in log_path.read_text(errors="replace").splitlines() if x.strip()]
+    except OSError:
+        return fallback
+    for line in reversed(lines):
+        if line.startswith(("affordvla.fit:", "affordvla.evaluate:", "affordvla.record:")):
+            return line
+    import re
+
+    for line in reversed(lines):
+        if re.match(r"^[\w.]*(Error|Exception|Interrupt|Exit)\b", line):
+            return line
+    return lines[-1] if lines else fallback
+
+
+def _tail(path: Path, n: int = 15) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-n:])
+    except OSError:
+        return ""
+
+
+# ============================================================================ collect
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def _metrics(job: Job) -> dict[str, float]:
+    raw = _read_json(job.run_dir / "metrics.json") or {}
+    out = {}
+    for k, v in raw.items():
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
+            out[str(k)] = float(v)
+    return out
+
+
+def _sim_from_result(res: Any, sim: str, trials: int) -> tuple[int, int] | None:
+    """(successes, episodes) of a results.json of this sim and number of trials, else None."""
+    if not isinstance(res, dict) or res.get("sim") != sim:
+        return None
+    eps, succ = res.get("episodes"), res.get("successes")
+    if not isinstance(eps, int) or not isinstance(succ, int) or eps < 1:
+        return None
+    requested = len(res.get("seeds") or []) or eps
+    if requested != trials:
+        return None
+    return succ, eps
+
+
+def callback_result(job: Job, sim: str, trials: int) -> tuple[int, int, str] | None:
+    """The training callback's evaluation of the final checkpoint, if it matches (sim, trials)."""
+    lines = job.run_dir / "sim_eval" / "results.jsonl"
+    if not lines.is_file():
+        return None
+    entries = []
+    for line in lines.read_text().splitlines():
+        try:
+            entries.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    ok = [e for e in entries if isinstance(e, dict) and e.get("status") == "ok"]
+    if not ok:
+        return None
+    last = max(ok, key=lambda e: e.get("step", -1))
+    res_path = Path(str(last.get("out", ""))) / "results.json"
+    got = _sim_from_result(_read_json(res_path), sim, trials)
+    return (got[0], got[1], str(res_path)) if got else None
+
+
+class Runner:
+    def __init__(self, settings: Settings, log=print) -> None:
+        self.s = settings
+        self.log = log
+
+    # ---------------------------------------------------------------- one job
+    def train(self, job: Job, launch: str) -> SeedResult:
+        res = SeedResult(seed=job.seed, run_dir=str(job.run_dir))
+        status_path = job.run_dir / "ablate.json"
+        if job.finished and launch != "all":
+            res.train = "ok"
+            if not status_path.is_file():
+                res.notes.append("collected (not launched by affordvla.ablate)")
+            return res
+        if launch == "never":
+            prev = _read_json(status_path) or {}
+            if prev.get("train") == "failed":
+                res.train, res.train_reason = "failed", str(prev.get("reason", ""))
+            else:
+                res.train_reason = "launch=never" + (" (unfinished run folder)" if job.run_dir.exists() else "")
+            return res
+        if job.run_dir.exists():
+            shutil.rmtree(job.run_dir)
+        job.run_dir.mkdir(parents=True)
+        cmd = self.s.fit_command(job)
+        log_path = job.run_dir / "ablate_fit.log"
+        self.log(f"[ablate] train {job.experiment} seed {job.seed} -> {job.run_dir} (log {log_path.name})")
+        rc, timed_out, wall = _run_logged(cmd, log_path, self.s.preset.fit_timeout_s, self.s.cfg.verbose)
+        if timed_out:
+            res.train, res.train_reason = "failed", f"timed out after {self.s.preset.fit_timeout_s:.0f}s"
+        elif rc != 0:
+            res.train, res.train_reason = "failed", f"exit {rc}: {failure_reason(log_path, 'no output')}"
+        elif not job.finished:
+            res.train, res.train_reason = "failed", "fit exited 0 but wrote no metrics.json / checkpoints/last.ckpt"
+        else:
+            res.train = "ok"
+        status = {"train": res.train, "reason": res.train_reason, "returncode": rc, "wall_s": round(wall, 1),
+                  "command": cmd, "preset": self.s.preset_name, "finished_unix": time.time()}
+        atomic_write_text(status_path, json.dumps(status, indent=1))
+        msg = "ok" if res.train == "ok" else f"FAILED: {res.train_reason}"
+        self.log(f"[ablate] train {job.experiment} seed {job.seed}: {msg} ({wall:.0f}s)")
+        if res.train != "ok" and not self.s.cfg.verbose:
+            self.log(_tail(log_path))
+        return res
+
+    def evaluate(self, job: Job, res: SeedResult, mode: str) -> None:
+        sim, trials = self.s.sim, self.s.trials
+        if sim is None or res.train != "ok":
+            return
+        if mode != "all":
+            got = callback_result(job, sim, trials)
+            if got:
+                res.sim, res.successes, res.episodes = "ok", got[0], got[1]
+                res.notes.append(f"sim result from the training callback ({got[2]})")
+                return
+            out = self.s.eval_out(job)
+            got2 = _sim_from_result(_read_json(out / "results.json"), sim, trials)
+            if got2:
+                res.sim, res.successes, res.episodes = "ok", got2[0], got2[1]
+                return
+        if mode == "never":
+            res.sim_reason = "evaluate=never"
+            return
+        out = self.s.eval_out(job)
+        cmd = self.s.eval_command(job)
+        log_path = out.parent / f"{out.name}.log"
+        self.log(f"[ablate] evaluate {job.experiment} seed {job.seed}: {sim}, {trials} episodes, {self.s.workers} worker(s)")
+        rc, timed_out, wall = _run_logged(cmd, log_path, self.s.preset.eval_timeout_s, self.s.cfg.verbose)
+        got = _sim_from_result(_read_json(out / "results.json"), sim, trials) if rc == 0 else None
+        if timed_out:
+            res.sim, res.sim_reason = "failed", f"timed out after {self.s.preset.eval_timeout_s:.0f}s"
+        elif rc != 0:
+            res.sim, res.sim_reason = "failed", f"exit {rc}: {failure_reason(log_path, 'no output')}"
+        elif got is None:
+            res.sim, res.sim_reason = "failed", f"no valid results.json with finished episodes in {out}"
+        else:
+            res.sim, res.successes, res.episodes = "ok", got[0], got[1]
+        msg = f"{res.successes}/{res.episodes}" if res.sim == "ok" else f"FAILED: {res.sim_reason}"
+        self.log(f"[ablate] evaluate {job.experiment} seed {job.seed}: {msg} ({wall:.0f}s)")
+        if res.sim == "failed" and not self.s.cfg.verbose:
+            self.log(_tail(log_path))
+
+    def run(self, jobs: Sequence[Job]) -> dict[str, list[SeedResult]]:
+        results: dict[str, list[SeedResult]] = {}
+        for job in jobs:
+            res = self.train(job, self.s.cfg.launch)
+            if res.train == "ok":
+                res.metrics = _metrics(job)
+                self.evaluate(job, res, self.s.cfg.evaluate)
+            results.setdefault(job.experiment, []).append(res)
+        return results
+
+
+# ============================================================================ output
+def render(settings: Settings, results: dict[str, list[SeedResult]]) -> tuple[str, str]:
+    cfg = settings.cfg
+    setting = f"{settings.preset_name} preset, seeds {list(cfg.seeds)}"
+    if settings.sim:
+        setting += f", {settings.trials} episodes per seed"
+    md = ablation_table(cfg.table, results, "markdown", sim=settings.sim, setting=setting)
+    tex = ablation_table(cfg.table, results, "latex", sim=settings.sim, setting=setting)
+    return md, tex
+
+
+def write_outputs(settings: Settings, results: dict[str, list[SeedResult]]) -> Path:
+    out = Path(settings.cfg.runs_dir).absolute() / settings.cfg.table
+    md, tex = render(settings, results)
+    atomic_write_text(out / "table.md", md)
+    atomic_write_text(out / "table.tex", tex)
+    payload = {"table": settings.cfg.table, "preset": settings.preset_name, "sim": settings.sim,
+               "trials": settings.trials, "seeds": list(settings.cfg.seeds),
+               "rows": {k: [r.to_dict() for r in v] for k, v in results.items()}}
+    atomic_write_text(out / "results.json", json.dumps(payload, indent=1))
+    return out
+
+
+def _ablate(cfg: AblateConfig) -> int:
+    settings = settings_from(cfg)
+    jobs = jobs_for(cfg)
+    to_launch = [j for j in jobs if cfg.launch == "all" or (cfg.launch == "missing" and not j.finished)]
+    if cfg.dry_run:
+        for j in jobs:
+            action = "train" if j in to_launch else ("collect" if j.finished else "not run (launch=never)")
+            print(f"[ablate] {j.experiment} seed {j.seed}: {action} ({j.run_dir})")
+            if j in to_launch:
+                print("  " + shlex.join(settings.fit_command(j)))
+            if settings.sim and not settings.preset.eval_in_fit:
+                print("  " + shlex.join(settings.eval_command(j)))
+        return 0
+    if to_launch:
+        check_configs(settings, to_launch)
+    runner = Runner(settings)
+    try:
+        results = runner.run(jobs)
+    except KeyboardInterrupt:
+        print("affordvla.ablate: interrupted", file=sys.stderr)
+        return 130
+    out = write_outputs(settings, results)
+    md, _ = render(settings, results)
+    print(md)
+    print(f"[ablate] wrote {out / 'table.md'}, {out / 'table.tex'}, {out / 'results.json'}")
+    failed = [r for rs in results.values() for r in rs if r.train == "failed" or r.sim == "failed"]
+    return 1 if failed else 0
+
+
+COMMAND = cli.Command("ablate", AblateConfig, __doc__, parser=lambda argv: parse_args(argv), passthrough="overrides",
+                      epilog=lambda: "presets (configs/ablate/): " + ", ".join(presets()))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return cli.run(COMMAND, _ablate, argv)
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+    sys.exit(main())

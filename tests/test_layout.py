@@ -1,0 +1,133 @@
+"""The package's layout holds: no import cycle (module-level and function-level imports alike), the
+inference side runs without Lightning, and the top level holds only the commands and the CLI."""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+from affordvla import cli
+
+SRC = Path(__file__).resolve().parents[1] / "src"
+PACKAGE = SRC / "affordvla"
+
+
+def _modules() -> dict[str, Path]:
+    mods = {}
+    for p in PACKAGE.rglob("*.py"):
+        parts = list(p.relative_to(SRC).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        mods[".".join(parts)] = p
+    return mods
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Module -> the affordvla modules it imports anywhere in its body (lazy imports count: a cycle
+    hidden in a function is still a cycle)."""
+    mods = _modules()
+
+    def owner(name: str) -> str | None:
+        while name and name not in mods:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    graph: dict[str, set[str]] = {m: set() for m in mods}
+    for m, path in mods.items():
+        for node in ast.walk(ast.parse(path.read_text())):
+            targets: list[str] = []
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                targets = [f"{node.module}.{a.name}" for a in node.names]
+            for t in targets:
+                o = owner(t)
+                if o and o != m:
+                    graph[m].add(o)
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components with more than one module (Tarjan)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    out: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_no_import_cycle():
+    found = cycles(import_graph())
+    assert not found, f"import cycles: {found}"
+
+
+def test_the_cycle_finder_finds_a_cycle():
+    assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_top_level_holds_only_commands_and_the_cli():
+    top = {p.stem for p in PACKAGE.glob("*.py")}
+    assert top == {"__init__", "cli", "errors", "registry", *cli.COMMANDS}, sorted(top)
+    rooms = {p.name for p in PACKAGE.iterdir() if p.is_dir() and (p / "__init__.py").exists()}
+    assert rooms == {"ablation", "config", "data", "evaluation", "inference", "models", "reporting", "segmenters",
+                     "training", "utils"}, sorted(rooms)
+
+
+def test_inference_never_imports_lightning(tiny_checkpoint, tmp_path):
+    """Export, load and serve a policy (one request through the real server) in a fresh process:
+    Lightning, DeepSpeed and the training code never get imported."""
+    code = f"""
+import sys
+import numpy as np
+from affordvla.inference.checkpoint import export_policy, load_policy
+from affordvla.inference.server import PolicyServer
+from affordvla_client.client import PolicyClient
+out = export_policy({str(tiny_checkpoint)!r}, {str(tmp_path / 'policy')!r})
+policy, cfg = load_policy(out)
+server = PolicyServer(policy, cfg, port=0)
+server.start()
+try:
+    client = PolicyClient(server.url)
+    m = client.metadata
+    obs = {{"images": {{v: np.zeros((64, 64, 3), np.uint8) for v in m["views"]}},
+           "state": np.zeros(m["state_dim"], np.float32), "instruction": "pick up the red cube"}}
+    actions = client.infer(obs)["actions"]
+    assert np.asarray(actions).shape[-1] == m["action_dim"], actions
+finally:
+    server.stop()
+bad = sorted(m for m in sys.modules if m.split(".")[0] in ("lightning", "pytorch_lightning", "deepspeed")
+             or m.startswith("affordvla.training"))
+print("IMPORTED:", bad)
+sys.exit(1 if bad else 0)
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
