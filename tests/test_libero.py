@@ -62,9 +62,8 @@ def test_protocol_config_and_suite_plan():
     (["venv=conda"], "venv='conda'"),
 ])
 def test_libero_config_errors(args, needle):
-    cfg = compose_eval_config(["checkpoint=x", "sim=libero", *args])
     with pytest.raises(EvalConfigError, match=needle.replace("(", r"\(").replace("[", r"\[")):
-        validate(cfg)
+        validate(compose_eval_config(["checkpoint=x", "sim=libero", *args]))  # a bad choice fails at composition
 
 
 def test_gripper_mapping_and_resize():

@@ -42,6 +42,7 @@ set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="${LEROBOT_VENV:-$ROOT/.venv-lerobot}"
 STAMP="$VENV/.lerobot-0.4.4-installed"
+. "$ROOT/tools/lib/venv.sh"
 export HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 PIP_DISABLE_PIP_VERSION_CHECK=1 DEBIAN_FRONTEND=noninteractive
 
 have_ffmpeg_libs() {
@@ -77,22 +78,8 @@ if ! have_ffmpeg_libs; then
   fi
 fi
 
-PY311="${PYTHON311:-}"
-if [ -z "$PY311" ]; then
-  for cand in python3.11 /root/.pyenv/versions/3.11*/bin/python3.11 /usr/bin/python3.11; do
-    if command -v "$cand" >/dev/null 2>&1 && "$cand" -c 'import sys; assert sys.version_info[:2] == (3, 11)' 2>/dev/null; then
-      PY311="$cand"; break
-    fi
-  done
-fi
-if [ -z "$PY311" ]; then
-  echo "Python 3.11 not found (lerobot 0.4.4 is the newest release for 3.11); set PYTHON311" >&2
-  exit 1
-fi
-
-if [ ! -x "$VENV/bin/python" ]; then
-  "$PY311" -m venv "$VENV"
-fi
+find_python PYTHON311 3.11 "the lerobot venv (lerobot 0.4.4 is the newest release for 3.11)"
+make_venv "$PYTHON311" "$VENV"
 PIP=("$VENV/bin/python" -m pip install -q)
 
 # torch & co. without their pins, then torch's own requirements minus triton.

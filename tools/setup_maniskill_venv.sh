@@ -44,6 +44,7 @@ STAMP="$VENV/.maniskill-installed"
 MIN_MESA=25
 export PIP_DISABLE_PIP_VERSION_CHECK=1 DEBIAN_FRONTEND=noninteractive
 unset PYTHONPATH VIRTUAL_ENV
+. "$ROOT/tools/lib/venv.sh"
 
 want="$(sha256sum "$REQ" | cut -d' ' -f1)"
 
@@ -108,23 +109,10 @@ fi
 start=$(date +%s)
 have_lavapipe || install_lavapipe
 
-PY="${MANISKILL_PYTHON_BASE:-}"
-if [ -z "$PY" ]; then
-  for cand in python3.11 /root/.pyenv/versions/3.11*/bin/python3.11 /usr/bin/python3.11; do
-    if command -v "$cand" >/dev/null 2>&1 && "$cand" -c 'import sys; assert sys.version_info[:2] == (3, 11)' 2>/dev/null; then
-      PY="$cand"; break
-    fi
-  done
-fi
-if [ -z "$PY" ]; then
-  echo "no Python 3.11 found for the maniskill venv (requirements/maniskill.txt is pinned for it); set MANISKILL_PYTHON_BASE" >&2
-  exit 1
-fi
+find_python MANISKILL_PYTHON_BASE 3.11 "the maniskill venv (requirements/maniskill.txt is pinned for it)"
 
 rm -f "$STAMP"
-if [ ! -x "$VENV/bin/python" ]; then
-  "$PY" -m venv "$VENV"
-fi
+make_venv "$MANISKILL_PYTHON_BASE" "$VENV"
 "$VENV/bin/python" -m pip install -q -r "$REQ" 2> >(grep -v "is ignored: it is neither a file nor a directory" >&2)
 write_pth
 

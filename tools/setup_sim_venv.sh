@@ -27,6 +27,7 @@ export PIP_DISABLE_PIP_VERSION_CHECK=1 DEBIAN_FRONTEND=noninteractive
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 export PYOPENGL_PLATFORM="${PYOPENGL_PLATFORM:-$MUJOCO_GL}"
 unset PYTHONPATH VIRTUAL_ENV
+. "$ROOT/tools/lib/venv.sh"
 
 want="$(sha256sum "$REQ" | cut -d' ' -f1)"
 
@@ -46,34 +47,11 @@ fi
 
 start=$(date +%s)
 
-if ! ldconfig -p 2>/dev/null | grep -q 'libEGL\.so\.1 '; then
-  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
-    echo "installing Mesa EGL/GL libraries for headless MuJoCo rendering"
-    apt-get update -qq
-    apt-get install -y -qq --no-install-recommends libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libgbm1 >/dev/null
-  else
-    echo "headless rendering needs Mesa's EGL: install libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libgbm1" >&2
-    exit 1
-  fi
-fi
-
-PY="${SIM_PYTHON_BASE:-}"
-if [ -z "$PY" ]; then
-  for cand in python3.11 /root/.pyenv/versions/3.11*/bin/python3.11 /usr/bin/python3.11 python3; do
-    if command -v "$cand" >/dev/null 2>&1 && "$cand" -c 'import sys; assert sys.version_info >= (3, 9)' 2>/dev/null; then
-      PY="$cand"; break
-    fi
-  done
-fi
-if [ -z "$PY" ]; then
-  echo "no Python >= 3.9 found for the sim venv (3.11 preferred); set SIM_PYTHON_BASE" >&2
-  exit 1
-fi
+need_shared_lib 'libEGL\.so\.1 ' "libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libgbm1" "headless MuJoCo rendering (Mesa EGL)"
+find_python SIM_PYTHON_BASE 3.9+ "the sim venv"
 
 rm -f "$STAMP"
-if [ ! -x "$VENV/bin/python" ]; then
-  "$PY" -m venv "$VENV"
-fi
+make_venv "$SIM_PYTHON_BASE" "$VENV"
 "$VENV/bin/python" -m pip install -q -r "$REQ"
 write_pth
 

@@ -298,6 +298,8 @@ class Command:
     parser: Callable[[list[str]], Any] | None = None
     #: extra help after the keys (config groups, presets, registries), computed when asked
     epilog: Callable[[], str] | None = None
+    #: what the command does with its parsed config (returns the exit code)
+    body: Callable[[Any], int | None] | None = None
 
     @property
     def prog(self) -> str:
@@ -307,6 +309,12 @@ class Command:
         if self.parser is not None:
             return self.parser(list(argv))
         return parse_config(self.schema, argv, positional=self.positional, passthrough=self.passthrough)
+
+    def main(self, argv: Sequence[str] | None = None) -> int:
+        """The command's entry point (``python -m`` and the console script): :func:`run`."""
+        if self.body is None:
+            raise TypeError(f"{self.prog}: Command has no body")
+        return run(self, self.body, argv)
 
     def help(self) -> str:
         paras = inspect.cleandoc(self.doc).split("\n\n") if self.doc else [f"python -m {self.prog} key=value ..."]
@@ -333,7 +341,10 @@ def run(command: Command, body: Callable[[Any], int | None], argv: Sequence[str]
     """Parse, then run ``body(cfg)``; help -> 0, bad input -> 2 with the message on stderr."""
     args = list(sys.argv[1:] if argv is None else argv)
     if any(a in HELP_FLAGS for a in args):
-        print(command.help())
+        try:
+            print(command.help())
+        except BrokenPipeError:  # `--help | head`
+            pass
         return 0
     try:
         cfg = command.parse(args)

@@ -35,11 +35,8 @@ def consolidate_checkpoint(cfg: ConsolidateConfig) -> int:
     return 0
 
 
-COMMAND = cli.Command("consolidate", ConsolidateConfig, __doc__)
-
-
-def main(argv: list[str] | None = None) -> int:
-    return cli.run(COMMAND, consolidate_checkpoint, argv)
+COMMAND = cli.Command("consolidate", ConsolidateConfig, __doc__, body=consolidate_checkpoint)
+main = COMMAND.main
 
 
 if __name__ == "__main__":

@@ -33,11 +33,8 @@ def export(cfg: ExportConfig) -> int:
     return 0
 
 
-COMMAND = cli.Command("export", ExportConfig, __doc__)
-
-
-def main(argv: list[str] | None = None) -> int:
-    return cli.run(COMMAND, export, argv)
+COMMAND = cli.Command("export", ExportConfig, __doc__, body=export)
+main = COMMAND.main
 
 
 if __name__ == "__main__":

@@ -547,11 +547,8 @@ def _ablate(cfg: AblateConfig) -> int:
 
 
 COMMAND = cli.Command("ablate", AblateConfig, __doc__, parser=lambda argv: parse_args(argv), passthrough="overrides",
-                      epilog=lambda: "presets (configs/ablate/): " + ", ".join(presets()))
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    return cli.run(COMMAND, _ablate, argv)
+                      epilog=lambda: "presets (configs/ablate/): " + ", ".join(presets()), body=_ablate)
+main = COMMAND.main
 
 
 if __name__ == "__main__":

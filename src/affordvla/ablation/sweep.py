@@ -324,11 +324,8 @@ def _sweep(args: SweepArgs) -> int:
     return 0 if all(o.ok for o in outcomes) else 1
 
 
-COMMAND = cli.Command("sweep", SweepArgs, __doc__, parser=parse_args, passthrough="overrides")
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    return cli.run(COMMAND, _sweep, argv)
+COMMAND = cli.Command("sweep", SweepArgs, __doc__, parser=parse_args, passthrough="overrides", body=_sweep)
+main = COMMAND.main
 
 
 if __name__ == "__main__":

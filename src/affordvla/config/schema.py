@@ -429,7 +429,18 @@ class LoggerConfig:
 
 
 @dataclass
-class SimEvalConfig:
+class EvalEpisodes:
+    """Which episodes an evaluation runs: keys of ``python -m affordvla.evaluate``, shared with the
+    training callback's section (``callbacks.sim_eval``), which passes them to it."""
+
+    sim: str = option("pick_cube", "sim preset (configs/sim/<sim>.yaml): its task, venv, spec and protocol")
+    trials: int = option(20, "episodes in all, or per task for suite sims")
+    workers: int = option(2, "sim worker processes")
+    seed: int = option(1_000_000, "episode i draws its scene with seed + i (disjoint from affordvla.record's seeds)")
+
+
+@dataclass
+class SimEvalConfig(EvalEpisodes):
     """Closed-loop sim evaluation during training (:mod:`affordvla.training.sim_eval`): every
     ``every_n_steps`` (and at the end with ``at_end``) a checkpoint file is evaluated by ``command``
     (default ``python -m affordvla.evaluate``) in a background process; results are logged as
@@ -442,13 +453,6 @@ class SimEvalConfig:
     every_n_steps: int = 1000
     #: evaluate the final checkpoint
     at_end: bool = True
-    #: sim preset (configs/sim/<sim>.yaml)
-    sim: str = "pick_cube"
-    #: episodes per evaluation
-    trials: int = 20
-    #: sim workers
-    workers: int = 2
-    seed: int = 1_000_000  # first episode seed (the evaluator's default: scenes disjoint from affordvla.record's)
     #: an evaluation running longer is killed
     timeout_s: float = 1800.0
     #: evaluations running at once (older ones are queued)

@@ -5,6 +5,7 @@ Each failure names the config key, the offending value and what would fix it.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 from omegaconf import DictConfig
@@ -19,6 +20,7 @@ from affordvla.training.schedule import TrainingSchedule
 DTYPES = ("float32", "bfloat16", "float16")
 ATTN = ("eager", "sdpa", "flash_attention_2")
 LOGGERS = ("csv", "tensorboard", "wandb", "none")
+log = logging.getLogger("affordvla")
 
 
 def _choice(key: str, value: str, valid) -> None:
@@ -125,6 +127,10 @@ def validate(cfg: DictConfig, check_data_paths: bool = True) -> TrainingSchedule
                 f"optim warmup ({warm} steps) is not shorter than stage {st.name!r} ({st.length} steps): the stage "
                 "would never reach its peak LR; lower optim.warmup_steps / optim.warmup_ratio or lengthen the stage"
             )
+    _check_schedule_name(cfg.schedule.name, schedule)
+    if not source.conditions_action:
+        log.warning("pooling=%s has no effect: affordance.source=%s does not condition the action head on a pooled "
+                    "mask (the pooling keys are carried in the config only)", cfg.pooling.name, cfg.affordance.source)
     if cfg.optim.warmup_steps is not None and cfg.optim.warmup_ratio is not None:
         raise ConfigError("set optim.warmup_steps or optim.warmup_ratio, not both (null the other)")
 
@@ -152,6 +158,22 @@ def validate(cfg: DictConfig, check_data_paths: bool = True) -> TrainingSchedule
     if cfg.callbacks.sim_eval.enabled:
         _validate_sim_eval(cfg.callbacks.sim_eval)
     return schedule
+
+
+#: the named schedules (configs/schedule/) and the stage shapes their names promise
+_SCHEDULE_SHAPES = {"one_stage_gt": ("gt",), "one_stage_pred": ("predicted",), "two_stage": ("gt", "predicted")}
+
+
+def _check_schedule_name(name: str, schedule: TrainingSchedule) -> None:
+    """A schedule named like one of configs/schedule/ must have that schedule's stage shape (the name
+    labels runs and ablation rows); a custom stage list takes its own name (schedule.name=...)."""
+    want = _SCHEDULE_SHAPES.get(name)
+    got = tuple(st.pool_with for st in schedule.stages)
+    if want is not None and got != want:
+        raise ConfigError(
+            f"schedule.name={name!r} promises stages pooling with {list(want)}, but schedule.stages pool with "
+            f"{list(got)}; select the matching schedule (schedule=one_stage_gt / one_stage_pred / two_stage) or give "
+            f"the custom stages their own schedule.name")
 
 
 def _validate_sim_eval(se: DictConfig) -> None:

@@ -419,11 +419,8 @@ def _annotate(cfg: AnnotateConfig) -> int:
 
 
 COMMAND = cli.Command("annotate", AnnotateConfig, __doc__, parser=parse_args,
-                      epilog=lambda: f"segmenters: {', '.join(SEGMENTERS.names())}; presets: {', '.join(sorted(PRESETS))}")
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    return cli.run(COMMAND, _annotate, argv)
+                      epilog=lambda: f"segmenters: {', '.join(SEGMENTERS.names())}; presets: {', '.join(sorted(PRESETS))}", body=_annotate)
+main = COMMAND.main
 
 
 if __name__ == "__main__":

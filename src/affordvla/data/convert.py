@@ -195,11 +195,8 @@ def _convert(cfg: ConvertConfig) -> int:
     return 0
 
 
-COMMAND = cli.Command("convert", ConvertConfig, __doc__)
-
-
-def main(argv: list[str] | None = None) -> int:
-    return cli.run(COMMAND, _convert, argv)
+COMMAND = cli.Command("convert", ConvertConfig, __doc__, body=_convert)
+main = COMMAND.main
 
 
 if __name__ == "__main__":

@@ -528,11 +528,8 @@ def _tasks() -> str:
     return "recordable tasks: " + ", ".join(task_names(recordable=True))
 
 
-COMMAND = cli.Command("record", RecordConfig, __doc__, epilog=_tasks)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    return cli.run(COMMAND, _record, argv)
+COMMAND = cli.Command("record", RecordConfig, __doc__, epilog=_tasks, body=_record)
+main = COMMAND.main
 
 
 if __name__ == "__main__":

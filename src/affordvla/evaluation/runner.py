@@ -54,6 +54,7 @@ import numpy as np
 from omegaconf import OmegaConf
 
 from affordvla import cli
+from affordvla.config.schema import EvalEpisodes
 from affordvla.config.store import config_dir
 from affordvla.errors import ConfigError
 from affordvla.evaluation.shards import MergeConfig, _merge, parse_shard, plan_digest
@@ -77,14 +78,9 @@ class ProtocolConfig:
                               choices=("none", "binarize_01", "binarize_pm1"))
 
 
-def _sim_names() -> list[str]:
-    return list(sim_presets())
-
-
 @dataclass
-class EvalConfig:
+class EvalConfig(EvalEpisodes):
     checkpoint: str = cli.option(help="a .ckpt written by affordvla.fit, an exported policy folder or a DeepSpeed folder")
-    sim: str = cli.option("pick_cube", "sim preset (configs/sim/<sim>.yaml): its task, venv, spec and protocol", choices=_sim_names)
     task: str = cli.option("pick_cube", "sim task the workers run (set by the sim preset)")
     venv: str = cli.option("sim", "which venv's python runs the workers (affordvla.evaluation.workers.SIM_VENVS: sim, libero, maniskill)")
     spec: Dict[str, Any] = cli.option(help="task spec overrides (spec.KEY=VALUE)", default_factory=dict)
@@ -98,9 +94,6 @@ class EvalConfig:
               "when it exists, else the built-in name rules)")
     max_steps: Optional[int] = cli.option(None, "overrides protocol.max_steps and every protocol.max_steps_per_suite entry (smoke runs)")
     shard: Optional[str] = cli.option(None, "i/n (0 <= i < n): run only episodes i, i+n, i+2n, ... of the plan (merge with merge=[DIR,...])")
-    trials: int = cli.option(20, "episodes in all, or per task for suite sims")
-    workers: int = cli.option(1, "sim worker processes")
-    seed: int = cli.option(1_000_000, "episode i draws its scene with seed + i (disjoint from affordvla.record's seeds)")
     out: Optional[str] = cli.option(None, "output folder (null: <checkpoint's run>/eval/<sim>-step<N>)")
     videos: int = cli.option(2, "rollout videos of the first N episodes")
     overlay_frames: int = cli.option(6, "frames per overlay image (what the policy saw, with its predicted mask)")

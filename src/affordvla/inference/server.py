@@ -275,11 +275,8 @@ def _serve(cfg: ServeConfig) -> int:
     return 0
 
 
-COMMAND = cli.Command("serve", ServeConfig, __doc__)
-
-
-def main(argv: list[str] | None = None) -> int:
-    return cli.run(COMMAND, _serve, argv)
+COMMAND = cli.Command("serve", ServeConfig, __doc__, body=_serve)
+main = COMMAND.main
 
 
 if __name__ == "__main__":

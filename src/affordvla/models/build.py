@@ -16,7 +16,7 @@ from affordvla.models.affordance_head import TwoWayAffordanceDecoder
 from affordvla.models.affordance_source import build_affordance_source
 from affordvla.models.backbone import Qwen3VLBackbone, build_qwen3vl_config, load_qwen3vl_local
 from affordvla.models.policy import AffordVLAPolicy
-from affordvla.models.pooling import AffordanceEmbedder, build_pooling
+from affordvla.models.pooling import AffordanceEmbedder, pooling_from_config
 from affordvla.models.vision_input import VisionInputSpec, check_processor_config
 from affordvla.models.tokenizer import build_offline_tokenizer, load_local_tokenizer, special_token_ids, tokenizer_fingerprint
 
@@ -74,8 +74,7 @@ def build_policy(cfg: DictConfig, stats: dict[str, Any]) -> AffordVLAPolicy:
     embedder = None
     if source.conditions_action:
         p = cfg.pooling
-        kwargs = {"hard": dict(threshold=p.threshold), "soft": dict(normalization=p.normalization, tau=p.tau), "topk_st": dict(k=p.k, tau=p.tau)}
-        embedder = AffordanceEmbedder(pooling=build_pooling(p.name, **kwargs.get(p.name, {})), vis_dim=backbone.vis_dim,
+        embedder = AffordanceEmbedder(pooling=pooling_from_config(p), vis_dim=backbone.vis_dim,
                                       llm_dim=backbone.llm_dim, grid=backbone.vision.grid,
                                       position_frequencies=p.position_frequencies,
                                       position_weights=p.position_weights)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import inspect
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -26,6 +27,7 @@ from affordvla.registry import Registry
 
 __all__ = [
     "POOLING",
+    "pooling_from_config",
     "PoolingOutput",
     "MaskPooling",
     "HardRegionPooling",
@@ -285,3 +287,11 @@ def build_pooling(name: str, **kwargs) -> MaskPooling:
     except TypeError as exc:
         raise TypeError(f"invalid arguments for pooling strategy {name!r} ({cls.__name__}): {exc}") from None
     return cls(**kwargs)
+
+
+def pooling_from_config(cfg: Any) -> MaskPooling:
+    """The strategy ``cfg.name`` with the ``pooling.*`` keys its constructor takes (by parameter
+    name: a new strategy declares its keys in its ``__init__`` and in PoolingConfig, nothing else)."""
+    cls = POOLING.get(cfg.name)
+    params = [n for n in inspect.signature(cls).parameters if n != "self"]
+    return build_pooling(cfg.name, **{n: cfg[n] for n in params if n in cfg})

@@ -78,93 +78,33 @@ class BenchmarkTable:
         return {**dict(zip(self.keys, row.values)), agg: row.values[-1]}
 
 
-def _r(method: str, *values: float, best=(), second=(), group: int = 0, ours: bool = False) -> PaperRow:
-    return PaperRow(method, tuple(float(v) for v in values), tuple(best), tuple(second), group, ours)
+PUBLISHED = Path(__file__).resolve().parent / "published"
 
 
-LIBERO = BenchmarkTable(
-    key="libero",
-    title="LIBERO",
-    label="tab:benchmark_results",
-    columns=("Spatial", "Object", "Goal", "Long", "Average"),
-    keys=("spatial", "object", "goal", "long"),
-    aggregate="mean",
-    rows=(
-        _r("Diffusion Policy", 78.5, 87.5, 73.5, 64.8, 76.1),
-        _r("OpenVLA", 84.7, 88.4, 79.2, 53.7, 76.5),
-        _r("π0", 96.8, 98.8, 95.8, 85.2, 94.2, second=(0, 1, 2)),
-        _r("π0-FAST", 96.4, 96.8, 88.6, 60.2, 85.5),
-        _r("CoT-VLA", 87.5, 91.6, 87.6, 69.0, 83.9),
-        _r("OpenVLA-OFT", 95.2, 94.2, 95.2, 93.2, 94.5, second=(3,)),
-        _r("GR00T-N1", 94.4, 97.6, 93.0, 90.6, 93.9),
-        _r("GR00T-N1.5", 96.5, 98.5, 91.0, 91.5, 94.4),
-        _r("DepthVLA", 96.4, 98.0, 95.8, 89.2, 94.9, second=(2, 4), group=1),
-        _r("SpatialVLA", 88.2, 89.9, 78.6, 55.5, 78.1, group=1),
-        _r("4D-VLA", 88.9, 95.2, 90.9, 79.1, 88.6, group=1),
-        _r("SP-VLA", 84.4, 85.6, 75.4, 54.2, 74.9, group=1),
-        _r("VLA-OS", 87.0, 96.5, 92.7, 66.0, 85.6, group=1),
-        _r("CoA-VLA", 85.3, 93.1, 85.8, 55.0, 79.8, group=1),
-        _r("Afford-VLA (paper)", 97.8, 99.6, 97.6, 94.6, 97.4, best=(0, 1, 2, 3, 4), group=1, ours=True),
-    ),
-    notes=("Success rates (%), 50 trials per task, 10 tasks per suite in the paper's protocol; Average = mean of the four suites.",),
-)
+def _load_yaml(name: str) -> dict[str, Any]:
+    import yaml
 
-SIMPLER = BenchmarkTable(
-    key="simpler",
-    title="SimplerEnv (WidowX / Bridge)",
-    label="tab:benchmark_results",
-    columns=("Put Spoon", "Put Carrot", "Stack Block", "Put Eggplant", "Average"),
-    keys=("put_spoon", "put_carrot", "stack_block", "put_eggplant"),
-    aggregate="mean",
-    rows=(
-        _r("RT-1-X", 0.0, 4.2, 0.0, 0.0, 1.1),
-        _r("Octo-Base", 15.8, 12.5, 0.0, 41.7, 17.5),
-        _r("OpenVLA-OFT", 34.2, 30.0, 30.0, 72.5, 41.8),
-        _r("RoboVLM", 50.0, 37.5, 0.0, 83.3, 42.7),
-        _r("Magma", 37.5, 29.2, 20.8, 91.7, 44.8),
-        _r("CogACT", 71.7, 50.8, 15.0, 67.5, 51.3, second=(0,)),
-        _r("SpatialVLA", 20.8, 20.8, 25.0, 70.8, 34.4),
-        _r("TraceVLA", 12.5, 16.6, 16.6, 65.0, 27.7),
-        _r("VideoVLA", 75.0, 20.8, 45.8, 70.8, 53.1, best=(0, 2)),
-        _r("π0", 29.2, 62.5, 29.2, 91.6, 53.1),
-        _r("π0.5", 49.3, 64.7, 44.7, 69.7, 57.1, second=(1, 2, 4)),
-        _r("Isaac-GR00T-N1.6-Bridge", 64.5, 65.5, 5.5, 93.0, 57.1, best=(1,), second=(4,)),
-        _r("Afford-VLA (paper)", 66.6, 54.2, 14.6, 96.8, 58.1, best=(3, 4), ours=True),
-    ),
-    notes=("Put Spoon: put spoon on towel; Put Carrot: put carrot on plate; Stack Block: stack green block on "
-           "yellow block; Put Eggplant: put eggplant in yellow basket. Average = mean of the four tasks.",),
-)
+    return yaml.safe_load((PUBLISHED / name).read_text())
 
-LIBERO_PLUS = BenchmarkTable(
-    key="libero_plus",
-    title="LIBERO-Plus (zero-shot)",
-    label="tab:main_results_plus",
-    columns=("Camera", "Robot", "Language", "Light", "Background", "Noise", "Layout", "Total"),
-    keys=("camera", "robot", "language", "light", "background", "noise", "layout"),
-    aggregate="pooled",
-    rows=(
-        _r("OpenVLA", 0.8, 3.5, 23.0, 8.1, 34.8, 15.2, 28.5, 15.6),
-        _r("OpenVLA-OFT", 56.4, 31.9, 79.5, 88.7, 93.3, 75.8, 74.2, 69.6, second=(0, 6, 7)),
-        _r("OpenVLA-OFT_w", 10.4, 38.7, 70.5, 76.8, 93.6, 49.9, 69.9, 55.8, second=(4,)),
-        _r("OpenVLA-OFT_m", 55.6, 21.7, 81.0, 92.7, 91.0, 78.6, 68.7, 67.9, second=(2, 3)),
-        _r("NORA", 2.2, 37.0, 65.1, 45.7, 58.6, 12.8, 62.1, 39.0),
-        _r("WorldVLA", 0.1, 27.9, 41.6, 43.7, 17.1, 10.9, 38.0, 25.0),
-        _r("UniVLA", 1.8, 46.2, 69.6, 69.0, 81.0, 21.2, 31.9, 42.9, second=(1,)),
-        _r("π0", 13.8, 6.0, 58.8, 85.0, 81.4, 79.0, 68.9, 53.6, second=(5,)),
-        _r("π0-Fast", 65.1, 21.6, 61.0, 73.2, 73.2, 74.4, 68.8, 61.6, best=(0,)),
-        _r("RIPT-VLA", 55.2, 31.2, 77.6, 88.4, 91.6, 73.5, 74.2, 68.4, second=(6,)),
-        _r("Afford-VLA (paper)", 56.0, 56.8, 91.5, 96.8, 97.0, 80.9, 78.9, 78.1, best=(1, 2, 3, 4, 5, 6, 7), group=1,
-           ours=True),
-    ),
-    notes=("The model trained on LIBERO, evaluated without fine-tuning. Total is over all tasks, not the plain mean of "
-           "the seven columns (Afford-VLA: mean 79.7, Total 78.1); ours pools the episodes of the categories present.",),
-)
 
+def _benchmarks() -> dict[str, BenchmarkTable]:
+    data = _load_yaml("benchmarks.yaml")["benchmarks"]
+    return {key: BenchmarkTable(
+        key=key, title=t["title"], label=t["label"], columns=tuple(t["columns"]), keys=tuple(t["keys"]),
+        aggregate=t["aggregate"], notes=tuple(t.get("notes", ())),
+        rows=tuple(PaperRow(r["method"], tuple(float(v) for v in r["values"]), tuple(r.get("best", ())),
+                            tuple(r.get("second", ())), int(r.get("group", 0)), bool(r.get("ours", False)))
+                   for r in t["rows"]))
+        for key, t in data.items()}
+
+
+BENCHMARKS = _benchmarks()
+LIBERO, SIMPLER, LIBERO_PLUS = BENCHMARKS["libero"], BENCHMARKS["simpler"], BENCHMARKS["libero_plus"]
 #: the paper's Average/Total differs from the mean of its columns by more than rounding here
 #: (checked by the tests; every other LIBERO / SimplerEnv row matches to 0.05)
-PAPER_AVERAGE_EXCEPTIONS = {("libero", "4D-VLA"): 88.525, ("simpler", "OpenVLA-OFT"): 41.675}
+PAPER_AVERAGE_EXCEPTIONS = {(e["table"], e["method"]): float(e["mean_of_columns"])
+                            for e in _load_yaml("benchmarks.yaml")["average_exceptions"]}
 
-BENCHMARKS = {t.key: t for t in (LIBERO, SIMPLER, LIBERO_PLUS)}
 
 
 @dataclass(frozen=True)
@@ -198,96 +138,28 @@ class AblationTable:
         raise KeyError(f"table {self.key}: no row {name!r}; rows: {', '.join(r.key for r in self.rows)}")
 
 
-ABLATIONS: dict[str, AblationTable] = {
-    t.key: t
-    for t in (
-        AblationTable(
-            key="pooling",
-            title="Ablation on mask pooling designs",
-            label="tab:ablation_mask_pooling",
-            first_column="Pooling Design",
-            properties=("Differentiable", "Localized Focus"),
-            rows=(
-                AblationRow("hard", "ablation_pooling_hard", "Hard Region Pooling", (False, True), 91.3),
-                AblationRow("soft", "ablation_pooling_soft", "Dense Soft Mask Pooling", (True, False), 96.0),
-                AblationRow("topk_st", "ablation_pooling_topk_st", "Sparse Top-K ST Patch Pooling", (True, True), 97.4,
-                            ours=True),
-            ),
-            note="All variants use the two-stage warmup schedule; stage 2 pools predicted masks.",
-        ),
-        AblationTable(
-            key="training_strategy",
-            title="Ablation on training strategies for affordance conditioning",
-            label="tab:ablation_training_strategy",
-            first_column="Training Strategy",
-            properties=("Cond. Reliability", "Action-to-Mask Feedback", "Train-Infer Alignment"),
-            rows=(
-                AblationRow("one_stage_gt", "ablation_training_one_stage_gt", "One-Stage w/ GT Pooling",
-                            ("High", False, False), 94.4),
-                AblationRow("one_stage_pred", "ablation_training_one_stage_pred", "One-Stage w/ Predicted Pooling",
-                            ("Low", True, True), 96.4),
-                AblationRow("two_stage", "ablation_training_two_stage", "Two-Stage Warmup + Predicted Pooling (Ours)",
-                            ("High", True, True), 97.4, ours=True),
-            ),
-            note="Pooling fixed to sparse top-K ST for all strategies.",
-        ),
-        AblationTable(
-            key="integration",
-            title="Ablation on affordance integration strategies",
-            label="tab:ablation_affordance_integration",
-            first_column="Integration Strategy",
-            properties=("Explicit Aff.", "Internal Head", "Differentiable"),
-            rows=(
-                AblationRow("a_baseline", "ablation_integration_a_baseline", "(a) Baseline", (False, False, False), 95.4),
-                AblationRow("b_implicit", "ablation_integration_b_implicit", "(b) Implicit Internal Affordance",
-                            (False, True, False), 95.9),
-                AblationRow("c_external", "ablation_integration_c_external", "(c) Explicit External Affordance",
-                            (True, False, False), 96.5),
-                AblationRow("d_internal_hard", "ablation_integration_d_internal_hard",
-                            "(d) Explicit Internal Affordance + Hard Pooling", (True, True, False), 91.3),
-                AblationRow("e_internal_st", "ablation_integration_e_internal_st", "(e) Explicit Internal Affordance",
-                            (True, True, True), 97.4, ours=True),
-            ),
-        ),
-        AblationTable(
-            key="main_ablation",
-            title="Ablation on internal affordance generation and action alignment",
-            label="tab:ablation_affordance_integration1",
-            first_column="Integration Strategy",
-            properties=("Internalized Generation", "Action Alignment"),
-            rows=(
-                AblationRow("a_baseline", "ablation_main_a_baseline", "(a) Baseline (no affordance)", (False, False), 95.4),
-                AblationRow("b_external", "ablation_main_b_external", "(b) External Affordance w Action Condition",
-                            (False, True), 96.5),
-                AblationRow("c_implicit", "ablation_main_c_implicit", "(c) Internal Affordance w/o Action Condition",
-                            (True, False), 95.9),
-                AblationRow("d_ours", "ablation_main_d_ours", "(d) Internal Affordance w Action Aligned (ours)",
-                            (True, True), 97.4, ours=True),
-            ),
-        ),
-    )
-}
+def _ablations() -> dict[str, AblationTable]:
+    """The tables of published/ablations.yaml, in file order; a row ``from: TABLE.ROW`` reuses that
+    row (same experiment file, same paper number) with the given fields replaced."""
+    tables: dict[str, AblationTable] = {}
+    for key, t in _load_yaml("ablations.yaml")["ablations"].items():
+        rows = []
+        for r in t["rows"]:
+            if "from" in r:
+                src_table, _, src_row = r["from"].partition(".")
+                base = tables[src_table].row(src_row)
+                fields = {k: (tuple(v) if k == "properties" else v) for k, v in r.items() if k != "from"}
+                rows.append(dataclasses.replace(base, **fields))
+            else:
+                rows.append(AblationRow(r["key"], r["experiment"], r["label"], tuple(r["properties"]), float(r["libero"]),
+                                        bool(r.get("ours", False))))
+        tables[key] = AblationTable(key=key, title=t["title"], label=t["label"], first_column=t["first_column"],
+                                    properties=tuple(t["properties"]), rows=tuple(rows), note=t.get("note", ""))
+    return tables
 
 
+ABLATIONS: dict[str, AblationTable] = _ablations()
 
-def _cpu_integration_table() -> AblationTable:
-    """The integration table's rows that run on CPU (the external row needs a frozen external
-    segmenter's masks in sim too) plus dense soft pooling from the pooling table, ours last."""
-    integ, pool = ABLATIONS["integration"], ABLATIONS["pooling"]
-    soft = dataclasses.replace(pool.row("soft"), label="Explicit Internal + Dense Soft Pooling",
-                               properties=(True, True, True))
-    ours = integ.row("e_internal_st")
-    rows = (*(integ.row(k) for k in ("a_baseline", "b_implicit", "d_internal_hard")), soft,
-            dataclasses.replace(ours, label=f"{ours.label} (top-k ST)"))
-    return AblationTable(key="integration_cpu", title="Affordance integration on the built-in task (CPU reproduction)",
-                         label="tab:ablation_affordance_integration_cpu", first_column=integ.first_column,
-                         properties=integ.properties, rows=rows,
-                         note="The integration table's rows that run on CPU, plus dense soft pooling; paper "
-                              "numbers are LIBERO averages.")
-
-
-ABLATIONS = {**{k: v for k, v in ABLATIONS.items() if k != "main_ablation"}, "integration_cpu": _cpu_integration_table(),
-             "main_ablation": ABLATIONS["main_ablation"]}
 
 # ============================================================================ our results
 @dataclass
@@ -783,11 +655,8 @@ def _tables(cfg: TablesConfig) -> int:
 COMMAND = cli.Command("tables", TablesConfig,
                       """``python -m affordvla.tables results=[eval/libero,eval/bridge,eval/plus] [format=markdown|latex] [out=FILE]``:
     the paper's benchmark tables with our rows, from evaluation results (suites/tasks/categories
-    from several result files are combined; one entry given twice is an error).""")
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    return cli.run(COMMAND, _tables, argv)
+    from several result files are combined; one entry given twice is an error).""", body=_tables)
+main = COMMAND.main
 
 
 if __name__ == "__main__":
