@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Regenerate the committed LeRobot fixtures under tests/data/lerobot_fixtures/ (needs the side venv:
+# Regenerate the committed LeRobot fixtures under tests/fixtures/lerobot/ (needs the side venv:
 # bash tools/setup_lerobot_venv.sh). All of it takes ~25 s here.
 #   v30_lerobot/            written by the real LeRobot (LeRobotDataset.create + add_frame + save_episode + finalize)
 #   v30_lerobot_frames.npz  LeRobotDataset's own decoded frames / columns of it
@@ -7,7 +7,7 @@
 #                           LeRobot's own v2.1 -> v3.0 conversion
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-OUT="$ROOT/tests/data/lerobot_fixtures"
+OUT="$ROOT/tests/fixtures/lerobot"
 SIDE="${LEROBOT_VENV:-$ROOT/.venv-lerobot}/bin/python"
 export HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 SVT_LOG=1
 mkdir -p "$OUT"

@@ -20,7 +20,7 @@ with lerobot's own `convert_dataset_v21_to_v30` and loaded with `LeRobotDataset`
 tools/lerobot_interop.py in the side venv), which also checks that the hand-laid layout is what
 LeRobot understands as v2.1.
 
-    .venv/bin/python tools/make_v21_fixture.py [OUT_DIR]   # default tests/data/lerobot_fixtures
+    .venv/bin/python tools/make_v21_fixture.py [OUT_DIR]   # default tests/fixtures/lerobot
 """
 
 from __future__ import annotations
@@ -194,7 +194,7 @@ def expected_from_lerobot(root: Path, out_npz: Path, side_python: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("out_dir", nargs="?", default=str(REPO / "tests/data/lerobot_fixtures"))
+    p.add_argument("out_dir", nargs="?", default=str(REPO / "tests/fixtures/lerobot"))
     p.add_argument("--side-python", default=str(REPO / ".venv-lerobot/bin/python"),
                    help="python of the side venv with lerobot (tools/setup_lerobot_venv.sh)")
     args = p.parse_args(argv)

@@ -8,7 +8,7 @@
 # Notes:
 # - A row is itself an experiment (experiment=<row>), so the settings of
 #   experiments/libero_afford_vla.yaml are repeated here as overrides (keep the two in step;
-#   tests/test_ablate.py checks the main ones agree).
+#   tests/ablation/test_ablate.py checks the main ones agree).
 # - No LIBERO sim evaluation is wired into configs/sim yet: sim is null, our rows show
 #   "not evaluated" beside the paper's numbers until one is (then set sim: <name> and trials: 500,
 #   the paper's 50 trials x 10 tasks per suite).

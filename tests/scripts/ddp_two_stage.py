@@ -1,6 +1,6 @@
 """Two-stage training (parts frozen after DDP wraps the model) under 2-process DDP on CPU (gloo).
 
-Run by tests/test_distributed.py as a subprocess: Lightning's DDP launcher re-executes this script.
+Run by tests/training/test_distributed.py as a subprocess: Lightning's DDP launcher re-executes this script.
 """
 
 import sys

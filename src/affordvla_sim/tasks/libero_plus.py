@@ -35,7 +35,7 @@ layout      ``_add_N`` / ``_levelL_sampleS``                      a BDDL with ad
                                                                   states in init_files/libero_newobj
 =========== ===================================================== =================================
 
-Every one of the 10,030 tasks matches exactly one rule (tests/test_libero_plus.py checks it on
+Every one of the 10,030 tasks matches exactly one rule (tests/evaluation/test_libero_plus.py checks it on
 the wheel's task list): camera 1599, robot 1550, language 1537, light 1142, background 1076,
 noise 1601, layout 1525.
 

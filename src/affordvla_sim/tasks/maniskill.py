@@ -49,7 +49,7 @@ State (``state()``), computed from the robot's links in the robot base frame:
 Rendering: by default the env is stepped without rendering (ManiSkill's own ``_step_action`` +
 ``get_info``, i.e. ``env.step`` minus its observation) and the observation is taken with the
 env's public ``get_obs(info)`` only when ``render()`` asks for it: the same frames ``env.step``
-would have returned (``tests/test_maniskill.py`` checks it), at a fraction of the cost on a CPU
+would have returned (``tests/evaluation/test_maniskill.py`` checks it), at a fraction of the cost on a CPU
 renderer (~95 ms a 128x128 camera with lavapipe, physics ~6 ms a step). ``render_every_step=true``
 steps through ``env.step`` instead. The digital twins' green-screening (real background images)
 is part of their ``get_obs``, so it applies either way.

@@ -16,7 +16,7 @@ from affordvla.ablation.ablate import load_preset, preset_overrides
 from affordvla.config.store import experiment_files
 from affordvla.reporting.tables import ABLATIONS
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TABLES = list(ABLATIONS)
 SWEEP_FILES = {t: ROOT / "ablations" / f"{t}.sweep.yaml" for t in TABLES}
 FIT = ["/usr/bin/env", "python", "-m", "affordvla.fit"]

@@ -26,7 +26,7 @@ from affordvla.training.module import AffordVLAModule
 from affordvla.training.sim_eval import SimEvalCallback, SimEvalWarning, _Eval, guarded_argv
 from tests.conftest import require_sim_python
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 FAKE = ROOT / "tests" / "scripts" / "fake_sim_evaluator.py"
 
 

@@ -17,8 +17,8 @@ from affordvla.data.annotate import main as annotate
 from affordvla.data.lerobot import LeRobotReader
 from affordvla.segmenters.model import build_tiny_clipseg
 
-ROOT = Path(__file__).resolve().parents[1]
-FIXTURE = ROOT / "tests" / "data" / "lerobot_fixtures" / "v30_lerobot"
+ROOT = Path(__file__).resolve().parents[2]
+FIXTURE = ROOT / "tests" / "fixtures" / "lerobot" / "v30_lerobot"
 SIDE_PY = ROOT / ".venv-lerobot" / "bin" / "python"
 
 

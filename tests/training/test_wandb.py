@@ -15,10 +15,10 @@ from affordvla.inference.checkpoint import read_checkpoint
 from affordvla.training.resume import RUN_KEY
 from affordvla.utils.wandb_offline import offline_runs, read_run
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 FAKE = ROOT / "tests" / "scripts" / "fake_sim_evaluator.py"
 ENV = {k: v for k, v in os.environ.items() if k not in ("WANDB_API_KEY", "WANDB_MODE", "WANDB_DIR")}
-ENV.update(HF_HUB_OFFLINE="1", NETRC=str(ROOT / "tests" / "data" / "no-such-netrc"))  # not logged in
+ENV.update(HF_HUB_OFFLINE="1", NETRC=str(ROOT / "tests" / "fixtures" / "no-such-netrc"))  # not logged in
 RUN = ["logger=wandb", "trainer.max_steps=4", "trainer.val_check_interval=2", "trainer.limit_val_batches=1",
        "trainer.log_every_n_steps=1", "trainer.enable_progress_bar=false", "callbacks.checkpoint_every_n_steps=2",
        "callbacks.sim_eval.enabled=true", "callbacks.sim_eval.every_n_steps=2", "callbacks.sim_eval.trials=10",

@@ -15,7 +15,7 @@ from affordvla.config.store import experiment_files
 from affordvla.errors import ConfigError
 from affordvla.config.validate import validate
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_default_config_is_typed_and_valid(compose):

@@ -204,7 +204,7 @@ def test_recorded_dataset_loads_in_real_lerobot(recorded, tmp_path):
     the same frames, actions and mask columns as our reader."""
     import subprocess
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     side = root / ".venv-lerobot" / "bin" / "python"
     if not side.exists():
         pytest.skip("no LeRobot side venv (make lerobot-venv)")

@@ -111,7 +111,7 @@ def test_stage_one_action_loss_has_no_graph(compose):
     assert out.loss_aff.requires_grad
 
 
-# the paper-scale runs (4B backbone, GPUs) get a dry run instead: tests/test_paper_experiments.py
+# the paper-scale runs (4B backbone, GPUs) get a dry run instead: tests/config/test_paper_experiments.py
 PAPER_SCALE = {"libero_afford_vla", "bridge_afford_vla"}
 
 

@@ -16,8 +16,8 @@ from affordvla.reporting import tables as T
 from affordvla.config.store import experiment_files
 from affordvla.utils.stats import wilson_interval
 
-ROOT = Path(__file__).resolve().parents[1]
-FAST_PRESET = ROOT / "tests" / "data" / "ablate" / "fast_synthetic.yaml"
+ROOT = Path(__file__).resolve().parents[2]
+FAST_PRESET = ROOT / "tests" / "fixtures" / "ablate" / "fast_synthetic.yaml"
 
 
 def _ci(s: int, n: int) -> str:
@@ -253,7 +253,7 @@ def test_presets_produce_valid_configs_for_every_row_of_every_table(tmp_path, mo
     for suite in ("libero_spatial", "libero_object", "libero_goal", "libero_10"):
         (tmp_path / suite).mkdir(exist_ok=True)
     monkeypatch.setenv("AFFORDVLA_LIBERO_DATA", str(tmp_path))
-    # (every row with both presets: tests/test_sweeps.py, through the sweep files; here ablate's own
+    # (every row with both presets: tests/ablation/test_sweeps.py, through the sweep files; here ablate's own
     # commands, with the callback's sim settings and run dirs: the rows of each schedule / affordance
     # source and the external rows' extra overrides)
     rows = {"tiny": ["ablation_pooling_hard", "ablation_training_one_stage_gt", "ablation_main_a_baseline",

@@ -21,7 +21,7 @@ from affordvla.inference.checkpoint import checkpoint_config, load_policy, read_
 from affordvla.errors import ConfigError
 from affordvla.config.validate import validate
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "TORCH_EXTENSIONS_DIR": str(ROOT / ".cache" / "torch_extensions"),
        "OMP_NUM_THREADS": "1"}
 # stage 1 (VLM, action head and W_aff frozen) is steps 1-2; weight decay large enough that a

@@ -26,7 +26,7 @@ from affordvla.data.sampler import ResumableDataLoader, ResumableSampler
 from affordvla.training.module import AffordVLAModule
 from affordvla.training.resume import RNG_KEY, AtomicCheckpointIO, find_resume_checkpoint, stored_run_info
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 # 12 training samples, batch 4: an epoch is 3 steps, so step 4 (the crash) is mid-epoch 1;
 # stage 1 is 3 steps; validation at step 4 (the checkpoint step) must not shift the RNG

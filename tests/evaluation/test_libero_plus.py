@@ -13,7 +13,7 @@ from affordvla.errors import ConfigError as EvalConfigError
 from affordvla.evaluation.runner import compose_eval_config, main, select_plus_tasks, validate
 from affordvla_sim.tasks.libero_plus import (ASSETS_FIX, CATEGORIES, base_name, category_key, classify,
                                              libero_language, load_classification)
-from tests.test_libero import require_libero_python
+from tests.evaluation.test_libero import require_libero_python
 
 SPATIAL = "pick_up_the_black_bowl_from_table_center_and_place_it_on_the_plate"  # "_table_" in a LIBERO name
 LONG = "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it"

@@ -11,8 +11,8 @@ import pytest
 
 from affordvla.training.fit import run
 
-ROOT = Path(__file__).resolve().parents[1]
-FIXTURE = ROOT / "tests" / "data" / "lerobot_fixtures" / "v30_lerobot"
+ROOT = Path(__file__).resolve().parents[2]
+FIXTURE = ROOT / "tests" / "fixtures" / "lerobot" / "v30_lerobot"
 
 PAPER = {"libero_afford_vla": dict(devices=4, stage2=140_000), "bridge_afford_vla": dict(devices=8, stage2=200_000)}
 
@@ -58,7 +58,7 @@ def test_dry_run_checks_the_data_when_it_is_there(compose, tmp_path):
     cfg = compose("experiment=libero_afford_vla", "dry_run=true", "backbone.allow_random_init=true",
                   f"data.sources=[{{root: '{FIXTURE}'}}]", "data.views=[front,wrist]",
                   "data.modality.cameras=[observation.images.front,observation.images.wrist]", "data.mask_keys=[]",
-                  "affordance=none", "schedule.stages=[{name: main}]", scale=False)  # the fixture has no masks
+                  "affordance=none", "schedule.name=main_only", "schedule.stages=[{name: main}]", scale=False)  # the fixture has no masks
     result = run(cfg, tmp_path)
     assert any(line.startswith("data: start-up pass") for line in result["dry_run"]["checked"])
 
@@ -74,7 +74,7 @@ def test_dry_run_still_fails_on_a_real_config_error(compose, tmp_path):
 def test_every_gpu_scale_experiment_gets_a_dry_run():
     from affordvla.config.store import experiment_files
     from affordvla.training.fit import compose_config
-    from tests.test_training import PAPER_SCALE
+    from tests.training.test_training import PAPER_SCALE
 
     assert PAPER_SCALE == set(PAPER)
     gpu = {n for n in experiment_files() if compose_config([f"experiment={n}"]).trainer.accelerator == "gpu"}

@@ -20,7 +20,7 @@ from affordvla.data.lerobot import DatasetFormatError, LeRobotReader, LeRobotWri
 from affordvla.data.lerobot_dataset import split_episodes
 from affordvla.data.synthetic_lerobot import LIBERO_CAMERAS as CAMERAS, write_synthetic_lerobot
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 LENGTHS = (5, 7, 4)
 S = 32
 

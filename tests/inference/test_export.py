@@ -11,7 +11,7 @@ import torch
 
 from affordvla.inference.checkpoint import checkpoint_summary, export_policy, is_checkpoint, load_policy
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _obs(cfg, n=2):
