@@ -127,7 +127,7 @@ class LiberoTask:
     def __init__(self, spec: LiberoSpec | None = None, render_size: int | None = None):
         self.spec = spec or LiberoSpec()
         self.size = render_size or self.spec.camera_size
-        self._benchmark, self._env_cls = _import_libero()
+        self._benchmark, self._env_cls = self._import_benchmark()
         self._suites: dict[str, Any] = {}
         self._init_states: dict[tuple[str, int], np.ndarray] = {}
         self.env = None
@@ -143,6 +143,11 @@ class LiberoTask:
         self._observe_next = False
         self._fresh = False
         self.timing: dict[str, float] = {}
+
+    @staticmethod
+    def _import_benchmark():
+        """(benchmark module, env class) of the LIBERO package this task runs."""
+        return _import_libero()
 
     # ---- episodes ------------------------------------------------------------------------
     def _suite(self, suite: str):

@@ -61,7 +61,7 @@ from typing import Any
 
 import numpy as np
 
-from .libero import CAMERAS, LiberoTask, _GatedSensor  # noqa: F401  (same observation conventions)
+from .libero import CAMERAS, LiberoTask  # noqa: F401  (same observation conventions)
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -279,28 +279,18 @@ class LiberoPlusTask(LiberoTask):
     name = "libero_plus"
 
     def __init__(self, spec: LiberoPlusSpec | None = None, render_size: int | None = None):
-        self.spec = spec or LiberoPlusSpec()
-        self.size = render_size or self.spec.camera_size
+        super().__init__(spec or LiberoPlusSpec(), render_size)  # LIBERO's env state, on LIBERO-Plus' package
+        self.category = ""
+        self._noise = 0
+        self.init_state = 0
+
+    @staticmethod
+    def _import_benchmark():
         _config_env()
         from liberoplus.liberoplus import benchmark
         from liberoplus.liberoplus.envs import OffScreenRenderEnv
 
-        self._benchmark, self._env_cls = benchmark, OffScreenRenderEnv
-        self._suites: dict[str, Any] = {}
-        self._init_states: dict[tuple[str, int], np.ndarray] = {}
-        self.env = None
-        self.key = None
-        self.suite, self.task_id, self.task_name, self.instruction = "", -1, "", ""
-        self.category = ""
-        self.steps = 0
-        self._obs: dict[str, Any] = {}
-        self._done = False
-        self._gates: dict[str, _GatedSensor] = {}
-        self._observe_next = False
-        self._fresh = False
-        self._noise = 0
-        self.init_state = 0
-        self.timing: dict[str, float] = {}
+        return benchmark, OffScreenRenderEnv
 
     def _suite(self, suite: str):
         if suite not in self._suites:

@@ -12,6 +12,7 @@ torchcodec applies on CPU): frames come out bit-identical to what LeRobot's ``Le
 from __future__ import annotations
 
 import bisect
+from typing import Any
 import os
 from collections.abc import Sequence
 from fractions import Fraction
@@ -202,18 +203,10 @@ class VideoEncoder:
         self._tmp.unlink(missing_ok=True)
 
 
-def encode_video(
-    frames: np.ndarray,
-    path: str | Path,
-    fps: int,
-    codec: str = "av1",
-    *,
-    crf: int | None = DEFAULT_CRF,
-    gop: int | None = DEFAULT_GOP,
-    preset: int | None = None,
-) -> Path:
-    """Encode uint8 [n, H, W, 3] RGB frames to an mp4 at ``path`` (atomically); frame k at k / fps s."""
-    enc = VideoEncoder(path, fps, codec, crf=crf, gop=gop, preset=preset)
+def encode_video(frames: np.ndarray, path: str | Path, fps: int, codec: str = "av1", **options: Any) -> Path:
+    """Encode uint8 [n, H, W, 3] RGB frames to an mp4 at ``path`` (atomically); frame k at k / fps s.
+    ``options``: :class:`VideoEncoder`'s keyword options (``crf``, ``gop``, ``preset``, ``pix_fmt``)."""
+    enc = VideoEncoder(path, fps, codec, **options)
     try:
         enc.add(frames)
     except BaseException:
