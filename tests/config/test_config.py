@@ -146,3 +146,25 @@ def test_inconsistent_combinations_fail_with_a_clear_message(compose, overrides,
 def test_baseline_does_not_need_masks(compose):
     cfg = compose("experiment=ablation_integration_a_baseline", "data.mask_keys=[]")
     validate(cfg)  # no error: the true baseline uses no masks at all
+
+
+def test_schedule_names_must_match_their_stages(compose):
+    """A named schedule promises its stage shape; custom stages take their own name."""
+    with pytest.raises(ConfigError, match=r"schedule.name='two_stage' promises stages pooling with \['gt', 'predicted'\]"):
+        validate(compose("schedule=two_stage", "schedule.stages=[{name: main, pool_with: predicted}]"))
+    with pytest.raises(ConfigError, match="schedule.name='one_stage_gt'"):
+        validate(compose("schedule=one_stage_gt", "schedule.stages.0.pool_with=predicted"))
+    validate(compose("schedule.name=my_schedule", "schedule.stages=[{name: main, pool_with: predicted}]"))
+
+
+def test_pooling_without_effect_is_named_once(compose, caplog):
+    import affordvla.config.validate as V
+
+    V._WARNED.clear()
+    with caplog.at_level("WARNING", logger="affordvla"):
+        for _ in range(2):
+            validate(compose("affordance=none", "schedule=one_stage_pred", "pooling=soft"))
+        validate(compose("pooling=soft"))  # internal: the pooling matters, no warning
+    msgs = [r.getMessage() for r in caplog.records if "has no effect" in r.getMessage()]
+    assert msgs == ["pooling=soft has no effect: affordance.source=none does not condition the action head on a "
+                    "pooled mask (the pooling keys are carried in the config only)"], msgs

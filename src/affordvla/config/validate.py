@@ -21,6 +21,7 @@ DTYPES = ("float32", "bfloat16", "float16")
 ATTN = ("eager", "sdpa", "flash_attention_2")
 LOGGERS = ("csv", "tensorboard", "wandb", "none")
 log = logging.getLogger("affordvla")
+_WARNED: set[tuple[str, str]] = set()  # one warning per process and combination
 
 
 def _choice(key: str, value: str, valid) -> None:
@@ -128,7 +129,8 @@ def validate(cfg: DictConfig, check_data_paths: bool = True) -> TrainingSchedule
                 "would never reach its peak LR; lower optim.warmup_steps / optim.warmup_ratio or lengthen the stage"
             )
     _check_schedule_name(cfg.schedule.name, schedule)
-    if not source.conditions_action:
+    if not source.conditions_action and (cfg.pooling.name, cfg.affordance.source) not in _WARNED:
+        _WARNED.add((cfg.pooling.name, cfg.affordance.source))
         log.warning("pooling=%s has no effect: affordance.source=%s does not condition the action head on a pooled "
                     "mask (the pooling keys are carried in the config only)", cfg.pooling.name, cfg.affordance.source)
     if cfg.optim.warmup_steps is not None and cfg.optim.warmup_ratio is not None:
