@@ -3,7 +3,7 @@ DeepSpeed (ZeRO) checkpoint folder, for ``affordvla.evaluate`` / ``affordvla.ser
 
 The file holds the fp32 ``state_dict`` and all metadata (resolved config, normalisation stats,
 step) and loads with ``weights_only``. Default ``out``: ``<DIR without .ckpt>.consolidated.ckpt``
-beside the folder (what :func:`affordvla.checkpoint.read_checkpoint` makes on the fly).
+beside the folder (what :func:`affordvla.inference.checkpoint.read_checkpoint` makes on the fly).
 """
 
 from __future__ import annotations

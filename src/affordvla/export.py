@@ -2,7 +2,7 @@
 
 ``DIR/model.safetensors`` holds the policy's weights (safetensors: no pickle, memory-mapped
 loading), ``DIR/affordvla.json`` the resolved config, normalisation stats, tokenizer fingerprint
-and step. ``affordvla.evaluate`` / ``affordvla.serve`` / :func:`affordvla.checkpoint.load_policy`
+and step. ``affordvla.evaluate`` / ``affordvla.serve`` / :func:`affordvla.inference.checkpoint.load_policy`
 take the folder wherever they take a checkpoint. PATH: a ``.ckpt`` file or a DeepSpeed folder.
 """
 

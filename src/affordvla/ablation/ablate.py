@@ -1,7 +1,7 @@
 """``python -m affordvla.ablate table=NAME [preset=tiny] [seeds=[0]] [launch=missing|never|all] [key=value ...]``
 
 Trains, evaluates and tabulates one of the paper's ablation tables (``pooling``,
-``training_strategy``, ``integration``, ``main_ablation``; rows in :data:`affordvla.tables.ABLATIONS`).
+``training_strategy``, ``integration``, ``main_ablation``; rows in :data:`affordvla.reporting.tables.ABLATIONS`).
 For each row x seed the run folder is ``<runs_dir>/<table>/<experiment>/seed<k>``:
 
 1. a run that finished (``metrics.json`` and ``checkpoints/last.ckpt``) is collected;
@@ -88,7 +88,7 @@ class PresetConfig:
 
 @dataclass
 class AblateConfig:
-    table: str = cli.option(help="the ablation table to run (affordvla.tables.ABLATIONS)", choices=lambda: list(ABLATIONS))
+    table: str = cli.option(help="the ablation table to run (affordvla.reporting.tables.ABLATIONS)", choices=lambda: list(ABLATIONS))
     preset: str = cli.option("tiny", "configs/ablate/<preset>.yaml (tiny, cpu, paper) or a path to a preset YAML file")
     seeds: List[int] = cli.option(help="training seeds per row, e.g. [0,1,2]", default_factory=lambda: [0])
     launch: str = cli.option("missing", "which runs to train: missing (unfinished), never, all (retrain)", choices=LAUNCH)

@@ -504,7 +504,7 @@ class RecordConfig:
 @dataclass
 class RecordSectionConfig(RecordConfig):
     """Record (or reuse) a built-in sim task's expert dataset before training and train on it
-    (``affordvla.record.ensure_dataset``): the dataset is reused when its fingerprint matches these
+    (``affordvla.data.record.ensure_dataset``): the dataset is reused when its fingerprint matches these
     settings, re-recorded otherwise, and ``data.sources.0.root`` is pointed at it."""
 
     enabled: bool = option(False, "record (or reuse) the dataset before training and train on it")

@@ -19,8 +19,8 @@ LIBERO-Plus (``sim=libero_plus``, the same venv; configs/sim/libero_plus.yaml)::
 
 runs each selected task once with LIBERO's protocol of its suite and adds ``per_category`` and
 ``libero_plus`` (per category: counts, or ``{"status": "assets missing", "fix": CMD}``), the
-shape :func:`affordvla.tables.libero_plus_table` takes; ``table.md`` is that table (LIBERO:
-:func:`affordvla.tables.libero_table`), and ``plan.classification`` says where the categories came
+shape :func:`affordvla.reporting.tables.libero_plus_table` takes; ``table.md`` is that table (LIBERO:
+:func:`affordvla.reporting.tables.libero_table`), and ``plan.classification`` says where the categories came
 from (a task_classification.json, or the built-in rules).
 
 Throughput, for every sim: ``shard=i/n`` runs episodes i, i+n, ... of the plan (n machines or a

@@ -1,7 +1,7 @@
 """Mask overlay images of held-out frames, logged at every validation (wandb, TensorBoard).
 
 One grid per validation: a column per sample, a row per view; the predicted mask tint, the
-selected top-k patches and the ground-truth outline (:func:`affordvla.report.mask_grid`). The
+selected top-k patches and the ground-truth outline (:func:`affordvla.reporting.figures.mask_grid`). The
 draw happens inside validation, whose RNG use :class:`~affordvla.training.resume.ExactResume`
 undoes, so logging images never changes training.
 """

@@ -12,7 +12,7 @@
   temporary folder and swapped in when every rank has finished, so a crash while saving leaves
   the previous checkpoint usable. :func:`consolidate` turns a folder into one ordinary
   checkpoint file for evaluation and serving (``python -m affordvla.consolidate``), and
-  :func:`affordvla.checkpoint.read_checkpoint` does that on the fly for a folder.
+  :func:`affordvla.inference.checkpoint.read_checkpoint` does that on the fly for a folder.
 """
 
 from __future__ import annotations
