@@ -15,10 +15,14 @@ from affordvla.training.fit import compose_config, fit_command
 
 
 def check(overrides: list[str]) -> str:
-    """Validate; returns the summary text or raises ConfigError / DatasetFormatError."""
+    """Compose and validate; returns the summary text or raises ConfigError / DatasetFormatError."""
+    return summary(compose_config(overrides))
+
+
+def summary(cfg) -> str:
+    """Validate a composed fit config and its data; returns the summary text."""
     from affordvla.data.datamodule import build_datamodule
 
-    cfg = compose_config(overrides)
     schedule = validate(cfg)
     dm = build_datamodule(cfg.data, cfg.action_head)
     dm.validate()
@@ -33,15 +37,13 @@ def check(overrides: list[str]) -> str:
     return "\n".join(lines)
 
 
-COMMAND = fit_command("validate", __doc__)
+def _validate(cfg) -> int:
+    print(summary(cfg))  # the config the runner composed (and checked) once
+    return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    def body(_cfg) -> int:
-        print(check(list(sys.argv[1:] if argv is None else argv)))
-        return 0
-
-    return cli.run(COMMAND, body, argv)
+COMMAND = fit_command("validate", __doc__, body=_validate)
+main = COMMAND.main
 
 
 if __name__ == "__main__":

@@ -397,9 +397,9 @@ def _fit_body(argv: Sequence[str] | None):
     return body
 
 
-def fit_command(name: str, doc: str | None) -> cli.Command:
+def fit_command(name: str, doc: str | None, body=None) -> cli.Command:
     """fit's and validate's command: the FitConfig schema, Hydra's composition as the parser."""
-    return cli.Command(name, FitConfig, doc or "", parser=compose_checked, epilog=_groups_help)
+    return cli.Command(name, FitConfig, doc or "", parser=compose_checked, epilog=_groups_help, body=body)
 
 
 COMMAND = fit_command("fit", __doc__)
