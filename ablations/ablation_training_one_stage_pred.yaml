@@ -1,8 +1,13 @@
 # @package _global_
-# Training strategy (paper Tab. training strategy)
-# Row: One-Stage w/ Predicted Pooling  (paper, LIBERO avg success: 96.4)
-# Predicted logits pooled (top-k ST) from step 0.
+# Ablation row ablation_training_one_stage_pred: affordance=internal, schedule=one_stage_pred, pooling=topk_st.
+# Top-k ST pooling of the model's own predicted logits from step 0 (no warmup).
+# Its rows in the paper's tables:
+#   Ablation on training strategies for affordance conditioning (paper Tab. ablation_training_strategy): One-Stage w/ Predicted Pooling (paper LIBERO avg 96.4)
+# A row holds only the method's axes; its scale is the paper's (configs/scale/paper.yaml).
+#   python -m affordvla.fit experiment=ablation_training_one_stage_pred dry_run=true     # paper scale: needs the weights and LIBERO
+#   python -m affordvla.fit experiment=ablation_training_one_stage_pred scale=cpu        # the built-in task at the demo's settings
 defaults:
+  - override /scale: paper
   - override /affordance: internal
   - override /schedule: one_stage_pred
   - override /pooling: topk_st

@@ -2,16 +2,15 @@
 # One run per row x seed (method: grid). Rows (ablations/<row>.yaml, paper LIBERO avg success %):
 #   ablation_pooling_hard                  Hard Region Pooling  (paper 91.3)
 #   ablation_pooling_soft                  Dense Soft Mask Pooling  (paper 96.0)
-#   ablation_pooling_topk_st               Sparse Top-K ST Patch Pooling  (paper 97.4)
+#   ablation_afford_vla                    Sparse Top-K ST Patch Pooling  (paper 97.4)
 #
 # With a wandb server (logged in: `wandb login` or WANDB_API_KEY):
 #   wandb sweep ablations/pooling.sweep.yaml        # prints the sweep id ENTITY/PROJECT/ID
 #   wandb agent ENTITY/PROJECT/ID                  # on each machine; runs until the grid is done
 # The agent starts: /usr/bin/env python -m affordvla.fit experiment=<row> seed=<k> logger=wandb
 #   run_dir=runs/ablate/pooling/<row>/seed<k>   (the layout `python -m affordvla.ablate table=pooling` collects)
-# As written, the rows use the default (tiny, synthetic) groups; for a paper-scale sweep add the
-# paper preset's overrides to `command` (print them: python -m affordvla.sweep ablations/pooling.sweep.yaml
-# preset=paper dry_run=true).
+# As written, the rows run at their own scale, the paper's (configs/scale/paper.yaml: Qwen3-VL-4B,
+# LIBERO, GPUs); for a CPU sweep on the built-in task add `- scale=cpu` to `command` (offline: -- scale=cpu).
 #
 # Offline (no server; the same commands, one after the other, failed runs reported and skipped):
 #   python -m affordvla.sweep ablations/pooling.sweep.yaml dry_run=true     # print the commands
@@ -30,7 +29,7 @@ parameters:
     values:
       - ablation_pooling_hard
       - ablation_pooling_soft
-      - ablation_pooling_topk_st
+      - ablation_afford_vla
   seed:
     values: [0, 1, 2]
 program: affordvla.fit

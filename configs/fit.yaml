@@ -1,5 +1,8 @@
-# The composed training config: one group per swappable axis. `experiment=NAME` picks a file
-# from experiments/ or ablations/ (each swaps groups and sets a few leaves).
+# The composed training config: one group per swappable axis of the method (affordance, pooling,
+# schedule, and the parts: backbone, affordance_head, action_head) and one for how big the run is
+# (scale: paper, cpu, tiny, smoke; configs/scale/, it selects the parts, data, optimiser, trainer
+# and evaluation). `experiment=NAME` picks a file from experiments/ or ablations/: an ablation row
+# selects only the method's axes (and the paper's scale), `scale=cpu` runs it on the built-in task.
 defaults:
   - fit_schema
   - _self_
@@ -14,6 +17,7 @@ defaults:
   - trainer: cpu
   - logger: csv
   - callbacks: default
+  - scale: smoke
   - experiment: null
 
 name: affordvla

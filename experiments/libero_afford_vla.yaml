@@ -1,90 +1,19 @@
 # @package _global_
-# The paper's LIBERO run (Tab. benchmark_results; hyper-parameters Tab. implementation_details):
-# Qwen3-VL-4B-Instruct from a local folder, 2 views (agent-view + wrist), 4 <AFF> queries per view,
-# sparse top-16 straight-through pooling (tau 1.0), DiT-B flow-matching head, two stages
-# (4K affordance warmup + 140K joint), AdamW with LR groups 1e-5 / 1e-4 / 2.5e-5, cosine to 1e-6,
-# batch 16 per GPU on 4 GPUs, DeepSpeed ZeRO-2, bf16 mixed precision. The four suites train jointly.
+# The paper's LIBERO run (Tab. benchmark_results): the full Afford-VLA at the paper's scale
+# (configs/scale/paper.yaml: Qwen3-VL-4B-Instruct from a local folder, the two-way decoder, DiT-B,
+# 144K steps on 4 GPUs with DeepSpeed ZeRO-2 in bf16, the four LIBERO suites trained jointly).
+# The same configuration as the ablation row experiment=ablation_afford_vla, under its own name.
 #
 #   export AFFORDVLA_QWEN3VL_4B=/models/Qwen3-VL-4B-Instruct
 #   export AFFORDVLA_LIBERO_DATA=/data/libero          # <suite>/ folders, LeRobot format + masks
 #   python -m affordvla.fit experiment=libero_afford_vla dry_run=true    # check before you queue
 #   python -m affordvla.fit experiment=libero_afford_vla                 # 4 GPUs on one node
 #   (clusters: README "Clusters")
-#
-# One deliberate difference: the paper warms the LR up over 5K steps, longer than its 4K stage 1,
-# so its stage 1 never reaches the peak LR (SPEC.md). Here stage 1 warms up over 400 steps and
-# stage 2 over 5K; set schedule.stages.0.warmup_steps=null optim.warmup_steps=5000 to disable the fix
-# (the validator will then refuse it, as it refuses every warmup longer than its stage).
 defaults:
-  - override /backbone: qwen3vl_4b
-  - override /affordance_head: two_way
-  - override /action_head: dit_b
+  - override /scale: paper
   - override /affordance: internal
   - override /schedule: two_stage
   - override /pooling: topk_st
-  - override /data: libero
-  - override /optim: adamw
-  - override /trainer: deepspeed_zero2
-  - override /logger: wandb
 
 name: libero_afford_vla
 seed: 0
-backbone:
-  dtype: float32                 # master weights; DeepSpeed's bf16 mode casts the working copy
-  attn_implementation: sdpa      # flash_attention_2 where the flash-attn package is installed (paper)
-  gradient_checkpointing: true
-pooling:
-  name: topk_st
-  k: 16
-  tau: 1.0
-affordance_head:
-  num_queries: 4
-action_head:
-  chunk_size: 8
-  action_dim: 7
-  state_dim: 8                   # LIBERO's LeRobot state (eef pos 3, axis-angle 3, gripper 2); the paper's table says 7
-  num_inference_steps: 4
-  repeated_diffusion_steps: 4
-optim:
-  lr_vlm: 1.0e-5
-  lr_action_head: 1.0e-4
-  lr_rest: 2.5e-5
-  min_lr: 1.0e-6
-  warmup_steps: 5000
-  warmup_ratio: null
-schedule:
-  stages:
-    - name: affordance_warmup
-      steps: 4000
-      pool_with: gt
-      freeze: [vlm, action_head, w_aff]
-      act_loss_weight: 0.0
-      aff_loss_weight: 1.0
-      warmup_steps: 400
-    - name: joint
-      pool_with: predicted
-      act_loss_weight: 1.0
-      aff_loss_weight: 0.5
-      warmup_steps: 5000
-data:
-  batch_size: 16
-  val_batch_size: 16
-  num_workers: 8
-  image_size: 224
-  sources:
-    - root: ${oc.env:AFFORDVLA_LIBERO_DATA,/data/libero}/libero_spatial
-    - root: ${oc.env:AFFORDVLA_LIBERO_DATA,/data/libero}/libero_object
-    - root: ${oc.env:AFFORDVLA_LIBERO_DATA,/data/libero}/libero_goal
-    - root: ${oc.env:AFFORDVLA_LIBERO_DATA,/data/libero}/libero_10
-trainer:
-  devices: 4
-  max_steps: 144000
-  precision: bf16-mixed
-  accumulate_grad_batches: 1
-  val_check_interval: 5000
-  limit_val_batches: 20
-callbacks:
-  checkpoint_every_n_steps: 10000
-  save_top_k: -1
-logger:
-  group: libero

@@ -13,7 +13,9 @@ import pytest
 import torch
 
 # Small data and a 64 px image (4x4 patch grid) keep every Lightning run to seconds on 2 cores.
-TEST_SCALE = [
+# TEST_SIZES shrinks whatever scale a config runs at; TEST_SCALE also selects scale=smoke (the tiny
+# model on generated scenes), so an ablation row (paper scale by default) runs here in seconds.
+TEST_SIZES = [
     "data.num_train_samples=16",
     "data.num_val_samples=4",
     "data.batch_size=2",
@@ -25,6 +27,7 @@ TEST_SCALE = [
     "trainer.log_every_n_steps=1",
     "logger=csv",
 ]
+TEST_SCALE = ["scale=smoke", *TEST_SIZES]
 
 
 @pytest.fixture(autouse=True)

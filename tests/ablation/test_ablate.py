@@ -47,13 +47,14 @@ def test_benchmark_numbers_match_the_spec():
 
 
 def test_ablation_rows_are_the_row_files_with_their_paper_numbers():
-    """Each row's experiment file exists and its header comment names the same paper number."""
+    """Each row's experiment file exists and its header comment names the row's paper number (a file
+    shared by several tables' rows names each)."""
     files = experiment_files()
     for t in T.ABLATIONS.values():
         for r in t.rows:
-            text = files[r.experiment].read_text()
-            m = re.search(r"paper, LIBERO avg success: ([\d.]+)", text)
-            assert m and float(m.group(1)) == r.libero, (r.experiment, m and m.group(1))
+            text = files[r.experiment].read_text().split("\ndefaults:")[0]
+            numbers = [float(x) for x in re.findall(r"\(paper LIBERO avg ([\d.]+)\)", text)]
+            assert r.libero in numbers, (r.experiment, r.libero, numbers)
 
 
 @pytest.mark.parametrize("table", [T.LIBERO, T.SIMPLER])
@@ -236,7 +237,7 @@ def test_dry_run_prints_the_fit_commands(tmp_path, capsys):
     out = capsys.readouterr().out
     assert out.count("[ablate] ") == 6
     d = tmp_path.absolute() / "training_strategy" / "ablation_training_one_stage_gt" / "seed2"
-    assert f"experiment=ablation_training_one_stage_gt seed=2 run_dir={d} backbone=tiny" in out
+    assert f"experiment=ablation_training_one_stage_gt seed=2 run_dir={d} scale=tiny" in out
     assert "callbacks.sim_eval.trials=10" in out and out.rstrip().endswith("trainer.max_steps=50")
     assert not any(tmp_path.iterdir())
 
@@ -256,9 +257,9 @@ def test_presets_produce_valid_configs_for_every_row_of_every_table(tmp_path, mo
     # (every row with both presets: tests/ablation/test_sweeps.py, through the sweep files; here ablate's own
     # commands, with the callback's sim settings and run dirs: the rows of each schedule / affordance
     # source and the external rows' extra overrides)
-    rows = {"tiny": ["ablation_pooling_hard", "ablation_training_one_stage_gt", "ablation_main_a_baseline",
-                     "ablation_integration_c_external", "ablation_main_c_implicit"],
-            "paper": ["ablation_integration_a_baseline", "ablation_integration_e_internal_st"]}
+    rows = {"tiny": ["ablation_pooling_hard", "ablation_training_one_stage_gt", "ablation_no_affordance",
+                     "ablation_external", "ablation_implicit"],
+            "paper": ["ablation_no_affordance", "ablation_afford_vla"]}
     for name, experiments in rows.items():
         s = A.settings_from(A.parse_args(["table=pooling", f"preset={name}"]))
         for exp in experiments:
@@ -429,48 +430,51 @@ def test_ablate_with_real_sim_evaluation(tmp_path, capsys):
     rc = A.main(["table=pooling", f"preset={preset}", "rows=[topk_st]", f"runs_dir={tmp_path}"])
     out = capsys.readouterr().out
     assert rc == 0, out
-    res = json.loads((tmp_path / "pooling" / "results.json").read_text())["rows"]["ablation_pooling_topk_st"][0]
+    res = json.loads((tmp_path / "pooling" / "results.json").read_text())["rows"]["ablation_afford_vla"][0]
     assert res["sim"] == "ok" and res["episodes"] == 2
     line = next(x for x in (tmp_path / "pooling" / "table.md").read_text().splitlines() if "Sparse Top-K" in x)
     assert f"{_ci(res['successes'], 2)} | 2 |" in line
 
 
-def test_paper_preset_agrees_with_the_libero_experiment(compose):
-    """configs/ablate/paper.yaml repeats experiments/libero_afford_vla.yaml as overrides: keep them in step."""
-    from affordvla.ablation.ablate import load_preset
+def _resolved(cfg, drop=()):
+    d = OmegaConf.to_container(cfg, resolve=True)
+    for key in drop:
+        node = d
+        *path, last = key.split(".")
+        for k in path:
+            node = node[k]
+        node.pop(last)
+    return d
 
+
+def test_the_paper_experiment_is_the_full_method_row_at_paper_scale(compose, monkeypatch):
+    """experiments/libero_afford_vla.yaml and the ablation row ablation_afford_vla (whose default scale
+    is the paper's) are one configuration under two names; the paper preset adds only scale=paper."""
+    from affordvla.ablation.ablate import load_preset, preset_overrides
+
+    monkeypatch.setenv("AFFORDVLA_QWEN3VL_4B", "/models/qwen")
     exp = compose("experiment=libero_afford_vla", scale=False)
+    row = compose("experiment=ablation_afford_vla", scale=False)
+    assert _resolved(exp, ["name", "run_dir"]) == _resolved(row, ["name", "run_dir"])
     preset = load_preset("paper")
-    from affordvla.ablation.ablate import preset_overrides
-
-    row = compose("experiment=ablation_pooling_topk_st", *preset_overrides(preset, "ablation_pooling_topk_st"), scale=False)
-    for key in ("backbone.preset", "pooling.k", "pooling.tau", "affordance_head.num_queries", "action_head.num_layers",
-                "optim.lr_vlm", "optim.lr_action_head", "optim.lr_rest", "optim.warmup_steps", "data.batch_size",
-                "trainer.strategy", "trainer.precision", "trainer.devices", "trainer.max_steps"):
-        a, b = OmegaConf.select(exp, key), OmegaConf.select(row, key)
-        assert a == b, f"{key}: experiment {a!r} != paper preset {b!r}"
-    assert [s.root for s in exp.data.sources] == [s.root for s in row.data.sources]
-    assert row.schedule.stages[0].steps == 4000 and row.schedule.stages[0].warmup_steps == 400
+    assert preset_overrides(preset, "ablation_afford_vla") == ["scale=paper"]
+    assert row.scale.name == "paper" and row.schedule.stages[0].steps == 4000 and row.schedule.stages[0].warmup_steps == 400
 
 
 def test_cpu_preset_is_the_demo(compose):
-    """configs/ablate/cpu.yaml (make reproduce-cpu) repeats experiments/quickstart.yaml as overrides:
-    its top-k ST row is the demo's model, data, schedule, steps and evaluation; every row composes."""
+    """configs/ablate/cpu.yaml (make reproduce-cpu) runs every row at scale=cpu, the scale of
+    experiments/quickstart.yaml: its top-k ST row is the demo's configuration (bar the demo's report and
+    progress bar) and every row composes and validates."""
     from affordvla.ablation.ablate import load_preset, preset_overrides
     from affordvla.config.validate import validate
 
     demo = compose("experiment=quickstart", scale=False)
     preset = load_preset("cpu")
-    row = compose("experiment=ablation_integration_e_internal_st",
-                  *preset_overrides(preset, "ablation_integration_e_internal_st"), scale=False)
-    for key in ("backbone", "affordance_head", "action_head", "optim", "pooling", "affordance", "data", "record",
-                "trainer.max_steps", "trainer.val_check_interval", "trainer.precision", "seed"):
-        a, b = OmegaConf.select(demo, key), OmegaConf.select(row, key)
-        if key == "record":
-            a, b = {**a, "out": None}, {**b, "out": None}  # the demo records into its default path, the preset names it
-        assert a == b, f"{key}: demo {a!r} != cpu preset {b!r}"
-    assert OmegaConf.to_container(demo.schedule.stages) == OmegaConf.to_container(row.schedule.stages)
+    assert preset.scale == "cpu" and not preset.fit and not preset.rows
+    row = compose("experiment=ablation_afford_vla", *preset_overrides(preset, "ablation_afford_vla"), scale=False)
+    drop = ["name", "run_dir", "report", "trainer.enable_progress_bar"]
+    assert _resolved(demo, drop) == _resolved(row, drop)
     assert preset.trials == demo.callbacks.sim_eval.trials == 50 and preset.sim == demo.callbacks.sim_eval.sim
-    assert [r.experiment for r in T.ABLATIONS["integration_cpu"].rows][-1] == "ablation_integration_e_internal_st"
+    assert [r.experiment for r in T.ABLATIONS["integration_cpu"].rows][-1] == "ablation_afford_vla"
     for r in T.ABLATIONS["integration_cpu"].rows:
         validate(compose(f"experiment={r.experiment}", *preset_overrides(preset, r.experiment), scale=False))

@@ -107,7 +107,7 @@ def test_every_sweep_run_composes_and_validates_with_the_preset(preset, paper_en
                 validate(cfg)
                 assert cfg.name == exp and cfg.seed == seed
                 assert cfg.run_dir == f"runs/ablate/{table}/{exp}/seed{seed}"  # the layout affordvla.ablate collects
-                assert cfg.logger.name == ("wandb" if preset == "paper" else "csv")  # the preset comes after logger=wandb
+                assert cfg.logger.name == "wandb"  # the sweep file's; a preset selects only the scale (and row extras)
             else:
                 assert generic == by_row[exp]
     params, argv = runs[-1]
@@ -247,4 +247,4 @@ def test_cli_entry_point_dry_run():
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.count("[sweep] run ") == 12
-    assert "experiment=ablation_main_d_ours seed=2 logger=wandb" in r.stdout
+    assert "experiment=ablation_afford_vla seed=2 logger=wandb" in r.stdout

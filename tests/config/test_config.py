@@ -38,14 +38,14 @@ def test_ablation_pooling_soft_selects_dense_soft_pooling(compose):
     "name, source, schedule, pooling",
     [
         ("ablation_pooling_hard", "internal", "two_stage", "hard"),
-        ("ablation_pooling_topk_st", "internal", "two_stage", "topk_st"),
+        ("ablation_afford_vla", "internal", "two_stage", "topk_st"),
         ("ablation_training_one_stage_gt", "internal", "one_stage_gt", "topk_st"),
         ("ablation_training_one_stage_pred", "internal", "one_stage_pred", "topk_st"),
-        ("ablation_integration_a_baseline", "none", "one_stage_pred", None),
-        ("ablation_integration_b_implicit", "implicit", "two_stage", None),
-        ("ablation_integration_c_external", "external", "one_stage_pred", None),
-        ("ablation_integration_d_internal_hard", "internal", "two_stage", "hard"),
-        ("ablation_integration_e_internal_st", "internal", "two_stage", "topk_st"),
+        ("ablation_no_affordance", "none", "one_stage_pred", None),
+        ("ablation_implicit", "implicit", "two_stage", None),
+        ("ablation_external", "external", "one_stage_pred", None),
+        ("ablation_pooling_hard", "internal", "two_stage", "hard"),
+        ("ablation_afford_vla", "internal", "two_stage", "topk_st"),
     ],
 )
 def test_ablation_rows_select_their_components(compose, name, source, schedule, pooling):
@@ -59,10 +59,10 @@ def test_ablation_rows_select_their_components(compose, name, source, schedule, 
 def test_every_paper_ablation_row_has_a_file():
     names = set(experiment_files())
     expected = {
-        "ablation_pooling_hard", "ablation_pooling_soft", "ablation_pooling_topk_st",
-        "ablation_training_one_stage_gt", "ablation_training_one_stage_pred", "ablation_training_two_stage",
-        "ablation_integration_a_baseline", "ablation_integration_b_implicit", "ablation_integration_c_external",
-        "ablation_integration_d_internal_hard", "ablation_integration_e_internal_st",
+        "ablation_pooling_hard", "ablation_pooling_soft", "ablation_afford_vla",
+        "ablation_training_one_stage_gt", "ablation_training_one_stage_pred", "ablation_afford_vla",
+        "ablation_no_affordance", "ablation_implicit", "ablation_external",
+        "ablation_pooling_hard", "ablation_afford_vla",
     }
     assert expected <= names
 
@@ -71,7 +71,7 @@ def test_unknown_experiment_lists_valid_choices(compose):
     with pytest.raises(MissingConfigException) as err:
         compose("experiment=ablation_pooling_sofft")
     msg = str(err.value)
-    assert "ablation_pooling_sofft" in msg and "ablation_pooling_soft" in msg and "ablation_training_two_stage" in msg
+    assert "ablation_pooling_sofft" in msg and "ablation_pooling_soft" in msg and "ablation_afford_vla" in msg
 
 
 def test_unknown_group_option_lists_valid_choices(compose):
@@ -144,7 +144,7 @@ def test_inconsistent_combinations_fail_with_a_clear_message(compose, overrides,
 
 
 def test_baseline_does_not_need_masks(compose):
-    cfg = compose("experiment=ablation_integration_a_baseline", "data.mask_keys=[]")
+    cfg = compose("experiment=ablation_no_affordance", "data.mask_keys=[]")
     validate(cfg)  # no error: the true baseline uses no masks at all
 
 

@@ -30,7 +30,11 @@ def test_paper_experiment_has_the_paper_hyperparameters(compose, name):
     assert s1.steps == 4000 and s1.pool_with == "gt" and set(s1.freeze) == {"vlm", "action_head", "w_aff"}
     assert cfg.trainer.max_steps - s1.steps == PAPER[name]["stage2"] and s2.pool_with == "predicted"
     assert (cfg.optim.lr_vlm, cfg.optim.lr_action_head, cfg.optim.lr_rest, cfg.optim.min_lr) == (1e-5, 1e-4, 2.5e-5, 1e-6)
-    assert tuple(cfg.optim.betas) == (0.9, 0.95) and s2.warmup_steps == 5000
+    from affordvla.training.schedule import TrainingSchedule
+
+    sched = TrainingSchedule(cfg.schedule, cfg.trainer.max_steps)
+    warm = [sched.warmup_steps(st, cfg.optim.warmup_steps, cfg.optim.warmup_ratio) for st in sched.stages]
+    assert tuple(cfg.optim.betas) == (0.9, 0.95) and warm == [400, 5000]
     assert cfg.data.batch_size == 16 and cfg.data.image_size == 224 and cfg.trainer.devices == PAPER[name]["devices"]
     assert cfg.trainer.strategy == "deepspeed" and cfg.trainer.deepspeed.stage == 2 and cfg.trainer.precision == "bf16-mixed"
     assert cfg.trainer.gradient_clip_val == 1.0 and cfg.logger.name == "wandb"
@@ -77,5 +81,9 @@ def test_every_gpu_scale_experiment_gets_a_dry_run():
     from tests.training.test_training import PAPER_SCALE
 
     assert PAPER_SCALE == set(PAPER)
-    gpu = {n for n in experiment_files() if compose_config([f"experiment={n}"]).trainer.accelerator == "gpu"}
-    assert gpu == set(PAPER), "a GPU experiment file is neither fast-dev-run nor dry-run tested"
+    files = experiment_files()
+    gpu = {n for n in files if compose_config([f"experiment={n}"]).trainer.accelerator == "gpu"}
+    # the ablation rows run at the paper's scale by default: each is fast-dev-run at scale=smoke
+    # (tests/training/test_training.py) and validated at scale=paper (tests/ablation/test_sweeps.py)
+    rows = {n for n, path in files.items() if path.parent.name == "ablations"}
+    assert gpu == set(PAPER) | rows, "a GPU experiment file is neither fast-dev-run nor dry-run tested"

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from tests.conftest import TEST_SCALE, require_sim_python
+from tests.conftest import TEST_SIZES, require_sim_python
 
 
 def test_quickstart_config_is_the_full_model_on_the_builtin_task(compose):
@@ -35,7 +35,7 @@ def test_shortened_demo_end_to_end(tmp_path, capsys):
 
     data = tmp_path / "pick_cube"
     cfg = compose_config([
-        *TEST_SCALE, "experiment=quickstart", f"record.out={data}", "record.episodes=3",
+        *TEST_SIZES, "experiment=quickstart", f"record.out={data}", "record.episodes=3",
         "trainer.max_steps=6", "trainer.val_check_interval=3", "callbacks.sim_eval.trials=2",
         "callbacks.sim_eval.workers=1", 'callbacks.sim_eval.overrides=["protocol.max_steps=6"]',
     ])

@@ -8,7 +8,7 @@ For each row x seed the run folder is ``<runs_dir>/<table>/<experiment>/seed<k>`
    otherwise, as ``launch`` allows (``missing``: unfinished runs; ``all``: every run, the old
    folder removed first; ``never``: none), it is trained in a subprocess::
 
-       python -m affordvla.fit experiment=<experiment> seed=<k> run_dir=<dir> <preset overrides> <overrides>
+       python -m affordvla.fit experiment=<experiment> seed=<k> run_dir=<dir> scale=<preset's scale> <preset overrides> <overrides>
 
    (log: ``<dir>/ablate_fit.log``; outcome: ``<dir>/ablate.json``);
 2. unless the preset has no sim (``sim: null``), its final checkpoint's sim result is taken from the
@@ -22,9 +22,11 @@ For each row x seed the run folder is ``<runs_dir>/<table>/<experiment>/seed<k>`
    failed to train or evaluate are marked with the reason, not dropped.
 
 Presets (``preset=NAME`` for ``configs/ablate/NAME.yaml``, or a path to a YAML file) are typed
-(:class:`PresetConfig`): the fit overrides every row gets, extra overrides per schedule and per
-row, the sim, its trials and workers. ``tiny``: minutes-scale CPU runs on the built-in
-``pick_cube`` sim; ``paper``: the paper's settings (LIBERO data, Qwen3-VL-4B, 144K steps on GPU).
+(:class:`PresetConfig`): the scale every row runs at (``scale=NAME``, configs/scale/; a row file
+holds only its axes), a few extra overrides for every row or for one row, the sim, its trials and
+workers. ``tiny``: minutes-scale CPU runs on the built-in ``pick_cube`` sim (scale=tiny); ``cpu``:
+the demo's settings (scale=cpu, ``make reproduce-cpu``); ``paper``: the paper's settings
+(scale=paper: LIBERO data, Qwen3-VL-4B, 144K steps on GPU).
 
 Every key is checked before any work (unknown keys and bad values exit 2 naming the key and the
 valid options), and so is the composed config of every run about to be launched. Other keys:
@@ -48,7 +50,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import OmegaConf
 
 from affordvla import cli
 from affordvla.errors import ConfigError
@@ -67,10 +69,10 @@ class PresetConfig:
     """A typed ablation preset (``configs/ablate/<name>.yaml``)."""
 
     description: str = ""
-    #: Hydra overrides for every row's fit, after ``experiment=<row> seed=<k> run_dir=<dir>``
+    #: the scale every row runs at (configs/scale/<scale>.yaml); null: each row's own (the paper's)
+    scale: Optional[str] = None
+    #: extra fit overrides for every row, after ``experiment=<row> seed=<k> run_dir=<dir> scale=<scale>``
     fit: List[str] = field(default_factory=list)
-    #: extra overrides for the rows whose experiment file selects this schedule (e.g. two_stage)
-    schedule: Dict[str, List[str]] = field(default_factory=dict)
     #: extra overrides for one row, by experiment name
     rows: Dict[str, List[str]] = field(default_factory=dict)
     #: sim preset (configs/sim/<sim>.yaml) the final checkpoints are evaluated in; null: no sim
@@ -153,16 +155,18 @@ def _check_preset(p: PresetConfig, path: Path) -> None:
     bad = [r for r in p.rows if r not in known]
     if bad:
         raise ConfigError(f"{where}: rows has unknown experiment(s) {bad}; valid: {', '.join(sorted(known))}")
-    schedules = sorted(x.stem for x in (config_dir() / "schedule").glob("*.yaml"))
-    bad = [s for s in p.schedule if s not in schedules]
-    if bad:
-        raise ConfigError(f"{where}: schedule has unknown schedule(s) {bad}; valid: {', '.join(schedules)}")
-    for o in [*p.fit, *(x for v in p.schedule.values() for x in v), *(x for v in p.rows.values() for x in v), *p.eval_overrides]:
+    scales = sorted(x.stem for x in (config_dir() / "scale").glob("*.yaml"))
+    if p.scale is not None and p.scale not in scales:
+        raise ConfigError(f"{where}: scale={p.scale!r} is not a scale; valid: {', '.join(scales)} (configs/scale/), "
+                          "or null: each row's own")
+    for o in [*p.fit, *(x for v in p.rows.values() for x in v), *p.eval_overrides]:
         if "=" not in o:
             raise ConfigError(f"{where}: override {o!r} is not key=value")
         key = o.split("=", 1)[0].lstrip("+~")
         if key in ("experiment", "seed", "run_dir"):
             raise ConfigError(f"{where}: override {o!r} sets {key}, which ablate sets per run")
+        if key == "scale":
+            raise ConfigError(f"{where}: override {o!r} sets the scale; use the preset's scale: key")
 
 
 def parse_args(argv: Sequence[str]) -> AblateConfig:
@@ -188,25 +192,9 @@ def parse_args(argv: Sequence[str]) -> AblateConfig:
     return cfg
 
 
-def row_schedule(experiment: str) -> str:
-    """The schedule an experiment file selects (``override /schedule: X``), else fit.yaml's default."""
-    from affordvla.config.store import config_dir, experiment_files
-
-    def pick(defaults) -> str | None:
-        for d in defaults or []:
-            if isinstance(d, (dict, DictConfig)):
-                for k, v in d.items():
-                    if str(k).replace("override", "").strip().lstrip("/") == "schedule":
-                        return str(v)
-        return None
-
-    found = pick(OmegaConf.load(experiment_files()[experiment]).get("defaults"))
-    return found or pick(OmegaConf.load(config_dir() / "fit.yaml").get("defaults")) or "two_stage"
-
-
 def preset_overrides(preset: PresetConfig, experiment: str) -> list[str]:
-    """The preset's fit overrides for one row: every row's, its schedule's, its own."""
-    return [*preset.fit, *preset.schedule.get(row_schedule(experiment), []), *preset.rows.get(experiment, [])]
+    """The preset's fit overrides for one row: its scale, every row's extras, the row's own."""
+    return [*([f"scale={preset.scale}"] if preset.scale else []), *preset.fit, *preset.rows.get(experiment, [])]
 
 
 # ============================================================================ plan
@@ -236,7 +224,8 @@ class Settings:
 
     def fit_command(self, job: Job) -> list[str]:
         cmd = [sys.executable, "-m", "affordvla.fit", f"experiment={job.experiment}", f"seed={job.seed}",
-               f"run_dir={job.run_dir}", *preset_overrides(self.preset, job.experiment)]
+               f"run_dir={job.run_dir}", *preset_overrides(self.preset, job.experiment),
+               "trainer.enable_progress_bar=false"]  # the run's output goes to a log file
         if self.sim and self.preset.eval_in_fit:
             cmd += ["callbacks.sim_eval.enabled=true", "callbacks.sim_eval.at_end=true",
                     f"callbacks.sim_eval.every_n_steps={_NEVER_STEPS}", f"callbacks.sim_eval.sim={self.sim}",

@@ -19,8 +19,8 @@ module is put first on the runs' PATH.
 Options (``key=value``; ``--help`` lists them); every argument after ``--`` is a Hydra override
 appended to every run, after the sweep's own arguments, so they win; ``dry_run=true`` prints the commands and runs nothing;
 ``max_runs=N`` stops after N runs (the sweep's ``run_cap`` applies too); ``preset=NAME`` appends
-the fit overrides of an ablation preset (``configs/ablate/NAME.yaml``, see :mod:`affordvla.ablate`)
-for each run's ``experiment`` (not its sim evaluation: that is ``affordvla.ablate``'s job). Failed runs are reported and the sweep goes on; the summary lists
+an ablation preset's scale (``scale=<scale>``) and row extras (``configs/ablate/NAME.yaml``, see
+:mod:`affordvla.ablate`) for each run's ``experiment`` (not its sim evaluation: that is ``affordvla.ablate``'s job). Failed runs are reported and the sweep goes on; the summary lists
 every run's exit code. Exit status: 0 all runs succeeded, 1 some failed, 2 invalid sweep file or
 arguments (before anything runs).
 
@@ -218,7 +218,7 @@ class SweepArgs:
     sweep: str = cli.option(help="the wandb sweep file (FILE.sweep.yaml; also accepted as the first bare argument)")
     dry_run: bool = cli.option(False, "print the commands and run nothing")
     max_runs: Optional[int] = cli.option(None, "stop after N runs (the sweep's run_cap applies too; null: the whole grid)")
-    preset: Optional[str] = cli.option(None, "append the fit overrides of configs/ablate/<preset>.yaml for each run's experiment")
+    preset: Optional[str] = cli.option(None, "append the scale and row extras of configs/ablate/<preset>.yaml for each run's experiment")
     overrides: List[str] = cli.option(help="fit overrides appended to every run after the sweep's own arguments "
                                            "(also: every argument after --)", default_factory=list)
 

@@ -522,6 +522,36 @@ class ReportConfig:
 
 
 @dataclass
+class Stage1Config:
+    """The affordance-warmup stage of ``schedule=two_stage`` at one scale (the schedule file reads
+    these through ``${scale.stage1.*}``): its length, what it freezes and its LR warmup."""
+
+    #: stage length in steps (paper: 4000)
+    steps: Optional[int] = None
+    #: stage length as a fraction of trainer.max_steps (when steps is null)
+    fraction: Optional[float] = 0.25
+    #: parts not trained in stage 1; a pretrained VLM is frozen (paper), a random-init one is not
+    freeze: List[str] = field(default_factory=lambda: ["vlm", "action_head", "w_aff"])
+    #: LR warmup of stage 1; null: optim.warmup_steps / optim.warmup_ratio
+    warmup_steps: Optional[int] = None
+
+
+@dataclass
+class ScaleConfig:
+    """How big a run is (``scale=NAME``, configs/scale/): the model size, data, steps, batch and
+    evaluation, orthogonal to the method's axes (affordance, pooling, schedule) that rows choose."""
+
+    #: the scale (configs/scale/<name>.yaml): paper, cpu, tiny, smoke
+    name: str = "smoke"
+    #: one line: what runs at this scale and what it needs
+    description: str = ""
+    #: appended to an error saying this scale cannot run here (missing weights or data): the fix
+    fallback: str = ""
+    #: the two-stage schedule's stage 1 at this scale
+    stage1: Stage1Config = field(default_factory=Stage1Config)
+
+
+@dataclass
 class FitConfig:
     #: experiment name (run folders, loggers)
     name: str = "affordvla"
@@ -538,6 +568,7 @@ class FitConfig:
     #: shapes and parameter groups on the meta device, the strategy and batch plan), write
     #: <run_dir>/dry_run.json, and exit
     dry_run: bool = False
+    scale: ScaleConfig = field(default_factory=ScaleConfig)
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     affordance_head: AffordanceHeadConfig = field(default_factory=AffordanceHeadConfig)
     pooling: PoolingConfig = field(default_factory=PoolingConfig)

@@ -66,10 +66,10 @@ def validate(cfg: DictConfig, check_data_paths: bool = True) -> TrainingSchedule
 
     bb = cfg.backbone
     if bb.pretrained_path is None and not bb.allow_random_init:
-        raise ConfigError(
+        raise ConfigError(_at_scale(cfg,
             f"backbone={bb.preset} needs weights: set backbone.pretrained_path to a local Qwen3-VL folder "
             "(or env AFFORDVLA_QWEN3VL_4B), or backbone.allow_random_init=true for a random-init dry run"
-        )
+        ))
     if bb.text_head_dim % 2 or sum(bb.mrope_section) != bb.text_head_dim // 2:
         raise ConfigError(f"backbone.mrope_section={list(bb.mrope_section)} must sum to text_head_dim/2={bb.text_head_dim // 2}")
     if bb.text_heads % bb.text_kv_heads:
@@ -156,10 +156,21 @@ def validate(cfg: DictConfig, check_data_paths: bool = True) -> TrainingSchedule
     if len(cfg.data.views) < 1:
         raise ConfigError("data.views must name at least one camera view")
     # record.enabled: fit records (or reuses) the dataset and points data.sources.0.root at it first
-    _validate_data(cfg.data, recorded=bool(cfg.record.enabled) or not check_data_paths)
+    try:
+        _validate_data(cfg.data, recorded=bool(cfg.record.enabled) or not check_data_paths)
+    except ConfigError as exc:
+        raise ConfigError(_at_scale(cfg, str(exc))) from None
     if cfg.callbacks.sim_eval.enabled:
         _validate_sim_eval(cfg.callbacks.sim_eval)
     return schedule
+
+
+def _at_scale(cfg: DictConfig, message: str) -> str:
+    """A missing-weights or missing-data error, with the scale's way out (scale=paper: ``scale=cpu``)."""
+    scale = cfg.get("scale")
+    if scale is None or not scale.fallback:
+        return message
+    return f"{message} (scale={scale.name}; {scale.fallback})"
 
 
 #: the named schedules (configs/schedule/) and the stage shapes their names promise

@@ -388,7 +388,10 @@ def _groups_help() -> str:
 
 
 def _fit_body(argv: Sequence[str] | None):
-    def body(_cfg: DictConfig) -> int:
+    def body(cfg: DictConfig) -> int:
+        args = sys.argv[1:] if argv is None else list(argv)
+        if not cfg.dry_run and not {"-m", "--multirun"} & set(args):
+            validate(cfg)  # a config that cannot run stops here, before Hydra creates the run folder
         if argv is not None:
             sys.argv = [sys.argv[0], *argv]
         _hydra_main()

@@ -20,7 +20,7 @@ ablations:
       properties: [true, false]
       libero: 96.0
     - key: topk_st
-      experiment: ablation_pooling_topk_st
+      experiment: ablation_afford_vla
       label: Sparse Top-K ST Patch Pooling
       properties: [true, true]
       libero: 97.4
@@ -43,7 +43,7 @@ ablations:
       properties: [Low, true, true]
       libero: 96.4
     - key: two_stage
-      experiment: ablation_training_two_stage
+      experiment: ablation_afford_vla
       label: Two-Stage Warmup + Predicted Pooling (Ours)
       properties: [High, true, true]
       libero: 97.4
@@ -56,27 +56,27 @@ ablations:
     note: ''
     rows:
     - key: a_baseline
-      experiment: ablation_integration_a_baseline
+      experiment: ablation_no_affordance
       label: (a) Baseline
       properties: [false, false, false]
       libero: 95.4
     - key: b_implicit
-      experiment: ablation_integration_b_implicit
+      experiment: ablation_implicit
       label: (b) Implicit Internal Affordance
       properties: [false, true, false]
       libero: 95.9
     - key: c_external
-      experiment: ablation_integration_c_external
+      experiment: ablation_external
       label: (c) Explicit External Affordance
       properties: [true, false, false]
       libero: 96.5
     - key: d_internal_hard
-      experiment: ablation_integration_d_internal_hard
+      experiment: ablation_pooling_hard
       label: (d) Explicit Internal Affordance + Hard Pooling
       properties: [true, true, false]
       libero: 91.3
     - key: e_internal_st
-      experiment: ablation_integration_e_internal_st
+      experiment: ablation_afford_vla
       label: (e) Explicit Internal Affordance
       properties: [true, true, true]
       libero: 97.4
@@ -106,22 +106,22 @@ ablations:
     note: ''
     rows:
     - key: a_baseline
-      experiment: ablation_main_a_baseline
+      experiment: ablation_no_affordance
       label: (a) Baseline (no affordance)
       properties: [false, false]
       libero: 95.4
     - key: b_external
-      experiment: ablation_main_b_external
+      experiment: ablation_external
       label: (b) External Affordance w Action Condition
       properties: [false, true]
       libero: 96.5
     - key: c_implicit
-      experiment: ablation_main_c_implicit
+      experiment: ablation_implicit
       label: (c) Internal Affordance w/o Action Condition
       properties: [true, false]
       libero: 95.9
     - key: d_ours
-      experiment: ablation_main_d_ours
+      experiment: ablation_afford_vla
       label: (d) Internal Affordance w Action Aligned (ours)
       properties: [true, true]
       libero: 97.4
