@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from affordvla.errors import ConfigError as EvalConfigError
-from affordvla.evaluation.runner import compose_eval_config, main, suite_plan, validate
+from affordvla.evaluation.benchmarks import benchmark_for
+from affordvla.evaluation.runner import compose_eval_config, main, validate
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 
@@ -45,12 +46,12 @@ def test_protocol_config_and_suite_plan():
     p = cfg.protocol
     assert (cfg.venv, cfg.trials, p.wait_steps, p.execute_steps, p.rotate_180, p.gripper) == \
         ("libero", 50, 10, 8, True, "binarize_01")
-    plan = suite_plan(cfg)
+    plan = benchmark_for("libero").plan(cfg)
     assert [(s, len(t), m) for s, t, m in plan] == [("libero_spatial", 10, 220), ("libero_object", 10, 280),
                                                    ("libero_goal", 10, 300), ("libero_10", 10, 520)]
     cfg = compose_eval_config(["checkpoint=x", "sim=libero", "suite=[libero_90,libero_goal]", "tasks=[0,3]", "max_steps=7"])
-    assert suite_plan(cfg) == [("libero_90", [0, 3], 7), ("libero_goal", [0, 3], 7)]
-    assert suite_plan(compose_eval_config(["checkpoint=x", "sim=libero", "suite=libero_90"]))[0][2] == 400
+    assert benchmark_for("libero").plan(cfg) == [("libero_90", [0, 3], 7), ("libero_goal", [0, 3], 7)]
+    assert benchmark_for("libero").plan(compose_eval_config(["checkpoint=x", "sim=libero", "suite=libero_90"]))[0][2] == 400
 
 
 @pytest.mark.parametrize("args, needle", [

@@ -10,7 +10,8 @@ import textwrap
 import pytest
 
 from affordvla.errors import ConfigError as EvalConfigError
-from affordvla.evaluation.runner import compose_eval_config, main, select_plus_tasks, validate
+from affordvla.evaluation.benchmarks.libero_plus import select_plus_tasks
+from affordvla.evaluation.runner import compose_eval_config, main, validate
 from affordvla_sim.tasks.libero_plus import (ASSETS_FIX, CATEGORIES, base_name, category_key, classify,
                                              libero_language, load_classification)
 from tests.evaluation.test_libero import require_libero_python

@@ -233,13 +233,13 @@ def test_worker_runs_a_pickcube_episode_against_the_policy_server(tiny_checkpoin
 def test_simpler_results_render_the_papers_simplerenv_table():
     """The SimplerEnv columns come from the episodes' ManiSkill env ids (render check on counts;
     the Bridge episodes themselves need the hub assets)."""
-    from affordvla.evaluation.summary import benchmark_entries
+    from affordvla.evaluation.benchmarks import benchmark_for
     from affordvla.reporting.tables import simpler_table
 
     envs = ["PutSpoonOnTableClothInScene-v1", "PutCarrotOnPlateInScene-v1", "StackGreenCubeOnYellowCubeBakedTexInScene-v1"]
     episodes = [{"id": i, "env_id": envs[i % 3]} for i in range(6)]
     results = {i: {"id": i, "success": i in (0, 1)} for i in range(6)}
-    entries = benchmark_entries("simpler_bridge", {}, episodes, results)["simpler"]
+    entries = benchmark_for("simpler_bridge").entries({}, episodes, results)["simpler"]
     assert {k: (v["successes"], v["n"]) for k, v in entries.items()} == {"put_spoon": (1, 2), "put_carrot": (1, 2),
                                                                          "stack_block": (0, 2)}
     ours = [line for line in simpler_table(entries).splitlines() if line.startswith("| **Ours")][0]

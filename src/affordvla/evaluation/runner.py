@@ -58,7 +58,8 @@ from affordvla.config.schema import EvalEpisodes
 from affordvla.config.store import config_dir
 from affordvla.errors import ConfigError
 from affordvla.evaluation.shards import MergeConfig, _merge, parse_shard, plan_digest
-from affordvla.evaluation.summary import benchmark_entries, markdown, summarise, write_tables
+from affordvla.evaluation.benchmarks import benchmark_for, write_tables
+from affordvla.evaluation.summary import markdown, summarise
 from affordvla.reporting.figures import overlay_grid, write_video
 from affordvla.utils.io import atomic_write_text
 
@@ -117,100 +118,6 @@ def compose_eval_config(argv: list[str]):
     return cli.parse_config(EvalConfig, argv, bases=[OmegaConf.load(presets[sim])], as_object=False)
 
 
-def suite_plan(cfg) -> list[tuple[str, list[int], int]] | None:
-    """For a suite sim (LIBERO): [(suite, task ids, max_steps)]; None for the others
-    (LIBERO-Plus: :func:`plus_plan`)."""
-    if cfg.task == "libero_plus":
-        return None
-    if cfg.categories is not None or cfg.tasks_per_category is not None or cfg.classification is not None:
-        raise ConfigError(f"categories=, tasks_per_category= and classification= are for sim=libero_plus; "
-                              f"task {cfg.task!r} has none")
-    if cfg.task != "libero":
-        if cfg.suite is not None or cfg.tasks is not None:
-            raise ConfigError(f"suite= and tasks= are for suite sims (sim=libero); task {cfg.task!r} has none")
-        return None
-    from affordvla_sim.tasks.libero import INIT_STATES_PER_TASK, SUITES, resolve_suites
-
-    suite = cfg.suite
-    if OmegaConf.is_config(suite):
-        suite = OmegaConf.to_container(suite)
-    try:
-        suites = resolve_suites(suite)
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
-    if cfg.trials > INIT_STATES_PER_TASK:
-        raise ConfigError(f"trials={cfg.trials}: LIBERO has {INIT_STATES_PER_TASK} fixed init states per task")
-    per_suite = dict(cfg.protocol.max_steps_per_suite)
-    plan = []
-    for s in suites:
-        tasks = list(range(SUITES[s])) if cfg.tasks is None else [int(t) for t in cfg.tasks]
-        bad = [t for t in tasks if not 0 <= t < SUITES[s]]
-        if bad or not tasks:
-            raise ConfigError(f"tasks={list(cfg.tasks or [])}: {s} has tasks 0..{SUITES[s] - 1}")
-        if cfg.max_steps is None and s not in per_suite:
-            raise ConfigError(f"protocol.max_steps_per_suite has no entry for {s} (has {sorted(per_suite)}); "
-                                  f"set protocol.max_steps_per_suite.{s}=N or max_steps=N")
-        plan.append((s, tasks, int(cfg.max_steps if cfg.max_steps is not None else per_suite[s])))
-    return plan
-
-
-def _listify(value: Any) -> Any:
-    return OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
-
-
-def plus_plan(cfg) -> dict[str, Any] | None:
-    """LIBERO-Plus: {"suites", "categories", "max_steps": {suite: n}}; None for the other sims."""
-    if cfg.task != "libero_plus":
-        return None
-    from affordvla_sim.tasks.libero_plus import CATEGORIES, SUITES
-
-    if cfg.tasks is not None:
-        raise ConfigError("sim=libero_plus selects tasks by category: categories=[...] tasks_per_category=N "
-                              "(tasks= is for sim=libero)")
-    if cfg.trials != 1:
-        raise ConfigError(f"trials={cfg.trials}: LIBERO-Plus runs every task once (its protocol; layout tasks "
-                              "have a single init state)")
-    suite = _listify(cfg.suite) if cfg.suite is not None else "all"
-    names = [suite] if isinstance(suite, str) else list(suite)
-    suites = []
-    for n in names:
-        for s in (SUITES if n == "all" else (n,)):
-            if s not in SUITES:
-                raise ConfigError(f"unknown LIBERO-Plus suite {s!r}; suites: {', '.join(SUITES)} (or all)")
-            if s not in suites:
-                suites.append(s)
-    cats = _listify(cfg.categories) if cfg.categories is not None else "all"
-    names = [cats] if isinstance(cats, str) else list(cats)
-    categories = []
-    for n in names:
-        for c in (CATEGORIES if n == "all" else (n,)):
-            if c not in CATEGORIES:
-                raise ConfigError(f"unknown LIBERO-Plus category {c!r}; categories: {', '.join(CATEGORIES)} (or all)")
-            if c not in categories:
-                categories.append(c)
-    if cfg.tasks_per_category is not None and cfg.tasks_per_category < 1:
-        raise ConfigError(f"tasks_per_category={cfg.tasks_per_category}: need at least 1 (null: every task)")
-    per_suite = dict(cfg.protocol.max_steps_per_suite)
-    steps = {}
-    for s in suites:
-        if cfg.max_steps is None and s not in per_suite:
-            raise ConfigError(f"protocol.max_steps_per_suite has no entry for {s}; set it or max_steps=N")
-        steps[s] = int(cfg.max_steps if cfg.max_steps is not None else per_suite[s])
-    return {"suites": suites, "categories": categories, "max_steps": steps}
-
-
-def select_plus_tasks(catalogue: list[dict], plan: dict[str, Any], per_category: int | None) -> list[dict]:
-    """Per category (in ``plan`` order), its tasks of the chosen suites taken round-robin over the
-    suites (suite order, then task order 0 within each), the first ``per_category`` (None: all)."""
-    chosen = []
-    for cat in plan["categories"]:
-        by_suite = [[t for t in catalogue if t["suite"] == s and t["category"] == cat] for s in plan["suites"]]
-        order = [t for group in zip(*[g + [None] * (max(map(len, by_suite)) - len(g)) for g in by_suite])
-                 for t in group if t is not None]
-        chosen += order if per_category is None else order[:per_category]
-    return chosen
-
-
 def validate(cfg, policy_cfg=None) -> None:
     from affordvla.evaluation.workers import SIM_VENVS
     from affordvla_sim.tasks import make_spec
@@ -234,8 +141,7 @@ def validate(cfg, policy_cfg=None) -> None:
     bad = {k: v for k, v in p.max_steps_per_suite.items() if v < 1}
     if bad:
         raise ConfigError(f"protocol.max_steps_per_suite: values must be >= 1, got {bad}")
-    suite_plan(cfg)
-    plus_plan(cfg)
+    benchmark_for(cfg.task).plan(cfg)
     parse_shard(cfg.shard)
     try:
         spec = make_spec(cfg.task, OmegaConf.to_container(cfg.spec))
@@ -261,24 +167,6 @@ def validate(cfg, policy_cfg=None) -> None:
                                   f"{cfg.task!r} has {task_cls.state_dim} and {task_cls.action_dim}")
 
 
-def plus_catalogue(python: Path, classification: str | None) -> dict[str, Any]:
-    """The LIBERO-Plus task list with categories, from the installed package (in the LIBERO venv)."""
-    import subprocess
-
-    from affordvla.config.store import project_root
-    from affordvla.evaluation.workers import sim_env
-    from affordvla_sim.tasks.libero_plus import resolve_classification
-
-    path = resolve_classification(classification, project_root())
-    code = ("import sys; from affordvla_sim.tasks.libero_plus import main; "
-            f"sys.exit(main(['catalogue'{', ' + repr(str(path)) if path else ''}]))")
-    proc = subprocess.run([str(python), "-c", code], env=sim_env(), capture_output=True, text=True, timeout=300)
-    if proc.returncode != 0:
-        raise ConfigError(f"LIBERO-Plus task list failed ({python}): {proc.stderr.strip()[-1500:]} "
-                              "(run `bash tools/setup_libero_venv.sh`)")
-    return json.loads(proc.stdout)
-
-
 def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
     from affordvla.inference.checkpoint import checkpoint_summary, is_checkpoint
     from affordvla.inference.server import server_from_checkpoint
@@ -294,15 +182,10 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
     if not cfg.protocol.views:
         cfg.protocol.views = {v: v for v in policy_cfg.data.views}
     validate(cfg, policy_cfg)
-    plan = suite_plan(cfg)
-    pplan = plus_plan(cfg)
+    bench = benchmark_for(cfg.task)
+    plan = bench.plan(cfg)
     shard = parse_shard(cfg.shard)
-    name = cfg.sim if plan is None else f"{cfg.sim}-{'+'.join(s.replace('libero_', '') for s, _, _ in plan)}"
-    if pplan is not None:
-        from affordvla_sim.tasks.libero_plus import CATEGORIES
-
-        if pplan["categories"] != list(CATEGORIES):
-            name = f"{cfg.sim}-{'+'.join(pplan['categories'])}"
+    name = bench.run_name(cfg, plan)
     if shard is not None:
         name = f"{name}-shard{shard[0]}of{shard[1]}"
     out = Path(cfg.out) if cfg.out else ckpt_path.parent.parent / "eval" / f"{name}-step{step}"
@@ -315,28 +198,10 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     resolved = OmegaConf.to_container(cfg, resolve=True)
 
-    from affordvla_sim.tasks import TASKS, make_spec, spec_to_dict
+    from affordvla_sim.tasks import make_spec, spec_to_dict
 
     spec = spec_to_dict(make_spec(cfg.task, OmegaConf.to_container(cfg.spec)))
-    # a task that lists its own episodes (simpler_bridge: per env, scene configuration, horizon)
-    planner = getattr(TASKS[cfg.task][1], "plan_episodes", None)
-    if plan is None and planner is not None:
-        episodes = planner(spec, cfg.trials, int(cfg.seed), max_steps=cfg.max_steps)
-    elif pplan is not None:  # LIBERO-Plus: one episode per selected task, init state 0
-        catalogue = plus_catalogue(python, cfg.classification)
-        tasks = select_plus_tasks(catalogue["tasks"], pplan, cfg.tasks_per_category)
-        episodes = [{"suite": t["suite"], "task_index": t["task_index"], "task_name": t["task_name"],
-                     "category": t["category"], "init_state": 0, "seed": 0, "max_steps": pplan["max_steps"][t["suite"]],
-                     **({"difficulty": t["difficulty"]} if t.get("difficulty") is not None else {})} for t in tasks]
-        for n, e in enumerate(episodes):
-            e["id"] = n
-    elif plan is None:
-        episodes = [{"id": i, "seed": int(cfg.seed) + i} for i in range(cfg.trials)]
-    else:  # suite, task, init state i (the suite's fixed init states; the seed is its index)
-        episodes = [{"suite": s, "task_id": t, "init_state": i, "seed": i, "max_steps": ms}
-                    for s, tasks, ms in plan for t in tasks for i in range(cfg.trials)]
-        for n, e in enumerate(episodes):
-            e["id"] = n
+    episodes = bench.episodes(cfg, plan, spec, python)
     protocol = OmegaConf.to_container(cfg.protocol, resolve=True)
     if protocol["image_size"] == "model":
         protocol["image_size"] = policy_cfg.data.get("image_size")
@@ -344,17 +209,9 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
     if cfg.max_steps is not None:
         protocol["max_steps"] = int(cfg.max_steps)
         protocol["max_steps_override"] = int(cfg.max_steps)
-    if plan is not None:
-        protocol["max_steps_used"] = {s: ms for s, _, ms in plan}
-    elif planner is not None:
-        protocol["max_steps_used"] = {str(ep.get("env_id", cfg.task)): int(ep["max_steps"]) for ep in episodes}
-    elif pplan is not None:
-        protocol["max_steps_used"] = pplan["max_steps"]
+    protocol.update(bench.protocol_info(cfg, plan, episodes))
     protocol["policy_noise"] = "seeded per request from (seed, episode id, query index)"
-    plan_info = {"episodes_total": len(episodes), "sha256": plan_digest(episodes)}
-    if pplan is not None:
-        plan_info.update(suites=pplan["suites"], categories=pplan["categories"],
-                         tasks_per_category=cfg.tasks_per_category, classification=catalogue["classification"])
+    plan_info = {"episodes_total": len(episodes), "sha256": plan_digest(episodes), **bench.plan_info(cfg, plan)}
     all_episodes = episodes
     if shard is not None:
         episodes = episodes[shard[0]::shard[1]]
@@ -419,7 +276,7 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
         "checkpoint": str(ckpt_path.resolve()), "global_step": step, "sim": cfg.sim, "task": cfg.task,
         **summary,
         "worker_failures": [f.to_dict() for f in pool.failures],
-        **benchmark_entries(cfg.task, summary, episodes, results),
+        **bench.entries(summary, episodes, results),
         "plan": plan_info,
         **({"shard": {"index": shard[0], "count": shard[1], "spec": cfg.shard, "episode_ids": [e["id"] for e in episodes],
                       "episodes": episodes, "episode_results": {str(i): results[i] for i in sorted(results)}}}

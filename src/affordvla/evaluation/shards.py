@@ -10,7 +10,8 @@ from typing import Any
 
 from affordvla import cli
 from affordvla.errors import ConfigError
-from affordvla.evaluation.summary import benchmark_entries, markdown, summarise, write_tables
+from affordvla.evaluation.benchmarks import benchmark_for, write_tables
+from affordvla.evaluation.summary import markdown, summarise
 from affordvla.utils.io import atomic_write_text
 
 
@@ -109,10 +110,11 @@ def merge_results(patterns: list[str], out: str | Path, overwrite: bool = False)
         raise ConfigError("merge: the shards' episodes do not make up the plan they name (sha256 differs)")
     summary = summarise(results, list(range(total)))
     report = {k: v for k, v in ref.items() if k not in ("shard", "media", "worker_failures", "out")}
-    for key in ("per_suite", "suite_average", "per_category", "not_run", "libero", "libero_plus"):
+    bench = benchmark_for(ref["task"])
+    for key in ("per_suite", "suite_average", "per_category", "not_run", *bench.report_keys):
         report.pop(key, None)
     report.update(summary)
-    report.update(benchmark_entries(ref["task"], summary, ordered, results))
+    report.update(bench.entries(summary, ordered, results))
     report["seeds"] = [e["seed"] for e in ordered]
     report["worker_failures"] = [dict(f, shard=r["shard"]["spec"]) for _, r in reports for f in r.get("worker_failures", [])]
     report["merged_from"] = [{"dir": str(d.resolve()), "shard": r["shard"]["spec"], "episodes": len(r["shard"]["episodes"]),

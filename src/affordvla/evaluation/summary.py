@@ -1,15 +1,13 @@
 """Summaries of evaluation episodes: success with 95% Wilson intervals overall, per task, per
-suite / category, failure outcomes, the markdown table, and the benchmark entries the paper's tables
-take (affordvla.reporting.tables)."""
+suite / category, failure outcomes and the markdown table (the paper-table files of a report's
+benchmark: affordvla.evaluation.benchmarks.write_tables)."""
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from affordvla.utils.io import atomic_write_text
 from affordvla.utils.stats import wilson_interval
 
 
@@ -21,7 +19,7 @@ def _task_key(r: dict) -> str:
     return f"{r['suite']}/{int(r['task_id']):02d}" if r.get("suite") else r["instruction"]
 
 
-def _rate(entry: dict[str, Any]) -> dict[str, Any]:
+def rate(entry: dict[str, Any]) -> dict[str, Any]:
     entry["success_rate"] = entry["successes"] / entry["n"] if entry["n"] else None
     entry["ci95"] = list(wilson_interval(entry["successes"], entry["n"]))
     return entry
@@ -50,7 +48,7 @@ def summarise(results: dict[int, dict], requested: list[int]) -> dict[str, Any]:
         t["n"] += 1
         t["successes"] += int(bool(r["success"]))
     for t in per_task.values():
-        _rate(t)
+        rate(t)
     per_suite: dict[str, dict[str, Any]] = {}
     for r in done:
         if not r.get("suite"):
@@ -63,7 +61,7 @@ def summarise(results: dict[int, dict], requested: list[int]) -> dict[str, Any]:
         if _task_key(r) not in e["tasks"]:
             e["tasks"].append(_task_key(r))
     for e in per_suite.values():
-        _rate(e)
+        rate(e)
         e["episode_wall_s_mean"] = e.pop("wall_s") / e["n"]
         e["steps_mean"] = e.pop("steps") / e["n"]
         e["tasks"] = sorted(e["tasks"])
@@ -74,7 +72,7 @@ def summarise(results: dict[int, dict], requested: list[int]) -> dict[str, Any]:
             e["n"] += 1
             e["successes"] += int(bool(r["success"]))
     for e in per_category.values():
-        _rate(e)
+        rate(e)
         e["episodes"] = e["n"]
     outcomes = _outcomes(done)
     env_build = [r["env_build_s"] for r in done if r.get("env_build_s") is not None]
@@ -155,65 +153,3 @@ def markdown(summary: dict[str, Any], header: str) -> str:
             e = errs.get(name)
             lines.append(f"| {name} | {n} | {'n/a' if e is None else f'{e:.2f}'} |")
     return "\n".join(lines) + "\n"
-
-
-_SIMPLER_COLUMNS = {"PutSpoonOnTableClothInScene-v1": "put_spoon", "PutCarrotOnPlateInScene-v1": "put_carrot",
-                    "StackGreenCubeOnYellowCubeBakedTexInScene-v1": "stack_block", "PutEggplantInBasketScene-v1": "put_eggplant"}
-
-
-_LIBERO_COLUMNS = {"libero_spatial": "spatial", "libero_object": "object", "libero_goal": "goal", "libero_10": "long"}
-
-
-def benchmark_entries(task: str, summary: dict[str, Any], episodes: list[dict], results: dict[int, dict]) -> dict[str, Any]:
-    """The entries affordvla.tables renders: ``libero`` {spatial, object, goal, long} from the
-    suites, ``libero_plus`` {category: counts, or {"status": "assets missing", "fix": ...}}."""
-    if task == "libero":
-        per_suite = summary.get("per_suite") or {}
-        return {"libero": {_LIBERO_COLUMNS[k]: v for k, v in per_suite.items() if k in _LIBERO_COLUMNS}}
-    if task == "simpler_bridge":  # the paper's four SimplerEnv columns, by ManiSkill env id
-        per_env: dict[str, dict[str, Any]] = {}
-        for e in episodes:
-            col = _SIMPLER_COLUMNS.get(str(e.get("env_id")))
-            r = results.get(int(e["id"]))
-            if col is None or r is None or r.get("status"):
-                continue
-            t = per_env.setdefault(col, {"n": 0, "successes": 0})
-            t["n"] += 1
-            t["successes"] += int(bool(r["success"]))
-        return {"simpler": {k: _rate(v) for k, v in per_env.items()}}
-    if task != "libero_plus":
-        return {}
-    from affordvla_sim.tasks.libero_plus import ASSETS_FIX, ASSETS_FIX_LINK
-
-    cats: dict[str, list[int]] = {}
-    for e in episodes:
-        cats.setdefault(e["category"], []).append(int(e["id"]))
-    per_category = summary.get("per_category") or {}
-    entries: dict[str, Any] = {}
-    for cat, ids in cats.items():
-        missing = [i for i in ids if i in results and results[i].get("status") == "assets missing"]
-        if cat in per_category:
-            entries[cat] = dict(per_category[cat], **({"assets_missing_episodes": len(missing)} if missing else {}))
-        elif missing:
-            entries[cat] = {"status": "assets missing", "fix": ASSETS_FIX, "fix_offline": ASSETS_FIX_LINK, "tasks": len(missing),
-                            "missing_example": results[missing[0]].get("missing")}
-        else:
-            entries[cat] = {"status": "not run", "lost_episodes": len([i for i in ids if i not in results])}
-    return {"libero_plus": entries}
-
-
-def write_tables(out: Path, report: dict[str, Any]) -> None:
-    """``table.md`` and ``table.tex`` beside results.json: our row under the paper's (LIBERO,
-    SimplerEnv, LIBERO-Plus)."""
-    from affordvla.reporting.tables import libero_plus_table, libero_table, simpler_table
-
-    for fmt, name in (("markdown", "table.md"), ("latex", "table.tex")):
-        parts = []
-        if report.get("libero"):
-            parts.append(libero_table(report["libero"], fmt=fmt))
-        if report.get("simpler"):
-            parts.append(simpler_table(report["simpler"], fmt=fmt))
-        if report.get("libero_plus"):
-            parts.append(libero_plus_table(report["libero_plus"], fmt=fmt))
-        if parts:
-            atomic_write_text(out / name, "\n".join(parts))
