@@ -2,9 +2,11 @@
 from __future__ import annotations
 
 import itertools
+import os
 from typing import Any
 
 import numpy as np
+from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 from .protocol import PROTOCOL_VERSION, ProtocolError, pack, unpack
@@ -21,10 +23,21 @@ class PolicyError(RuntimeError):
 class PolicyClient:
     """``PolicyClient("ws://host:port")``: metadata on connect, then ``infer(observation)``."""
 
-    def __init__(self, url: str, timeout: float = 60.0, max_message_bytes: int = 64 * 1024 * 1024):
+    def __init__(self, url: str, timeout: float = 60.0, max_message_bytes: int = 64 * 1024 * 1024,
+                 token: str | None = None):
         self.url = url
         self.timeout = timeout
-        self._ws = connect(url, open_timeout=timeout, max_size=max_message_bytes, compression=None)
+        token = token if token is not None else os.environ.get("AFFORDVLA_SERVE_TOKEN")
+        headers = {"Authorization": f"Bearer {token}"} if token else None
+        try:
+            self._ws = connect(url, open_timeout=timeout, max_size=max_message_bytes, compression=None,
+                               additional_headers=headers)
+        except InvalidStatus as exc:
+            if exc.response.status_code == 401:
+                raise PolicyError("unauthorized", f"{url} refused the connection: it needs its shared token "
+                                  f"({'the one sent is wrong' if token else 'none was sent'}; "
+                                  "PolicyClient(url, token=...) or env AFFORDVLA_SERVE_TOKEN)") from None
+            raise
         self._ids = itertools.count()
         meta = self._recv()
         if meta.get("type") != "metadata":

@@ -24,8 +24,10 @@ from torch.utils.data import Dataset
 from affordvla.config.schema import DatasetSourceConfig, ModalityConfig
 from affordvla.data.lerobot import DatasetFormatError, LeRobotReader
 from affordvla.data.normalize import stats_from_arrays
+from affordvla.utils.masks import faint_pixels, mask_from_image
 
 log = logging.getLogger("affordvla.data")
+_FAINT_WARNED: set[Path] = set()  # one warning per mask file and process
 
 DEFAULT_MASK_ROOT = "affordance_masks"
 MAX_REPORTED = 20
@@ -303,14 +305,20 @@ class LeRobotChunkDataset(Dataset):
         path = self.mask_root / str(rel)
         try:
             with Image.open(path) as im:
-                arr = np.asarray(im.convert("L"))
+                im.load()
+                mask = mask_from_image(im)  # 0/255, 0/1, bool and palette PNGs alike
+                faint = faint_pixels(im) if not mask.any() else 0
         except FileNotFoundError:
             raise DatasetFormatError(f"mask file {path} is missing (row {row}); re-run python -m affordvla.annotate") from None
         except Exception as exc:  # noqa: BLE001
             raise DatasetFormatError(f"mask file {path} is unreadable ({exc}); re-run python -m affordvla.annotate") from None
-        if arr.shape != hw:
-            raise DatasetFormatError(f"mask {path} is {arr.shape[0]}x{arr.shape[1]} but its frame is {hw[0]}x{hw[1]}")
-        return (arr > 127).astype(np.float32), True
+        if mask.shape != hw:
+            raise DatasetFormatError(f"mask {path} is {mask.shape[0]}x{mask.shape[1]} but its frame is {hw[0]}x{hw[1]}")
+        if faint and path not in _FAINT_WARNED:
+            _FAINT_WARNED.add(path)
+            log.warning("mask %s reads as empty but has %d non-zero pixels, none above 127 (and not a 0/1 mask): "
+                        "write masks as 0/255, 0/1, bool or palette PNGs", path, faint)
+        return mask.astype(np.float32), True
 
     # ----------------------------------------------------------------- in-memory cache
     def cache_bytes(self) -> int:

@@ -3,15 +3,19 @@
 A policy server: loads a checkpoint (weights, resolved config, normalisation stats) and answers
 observation -> action chunk in the env's action space (un-normalised) over the protocol in
 :mod:`affordvla_client.protocol` (msgpack over a websocket). Binds 127.0.0.1 unless told
-otherwise; sends metadata on connect; every reply carries its timing; ``GET /healthz`` answers
+otherwise (another host needs ``allow_remote=true``; ``token_file=`` makes every client send a
+shared token, compared in constant time before the websocket opens); sends metadata on connect; every reply carries its timing; ``GET /healthz`` answers
 while it is up. A malformed, oversized or wrongly shaped request gets an error reply naming what
 was wrong; the connection stays open and other clients are unaffected.
 """
 from __future__ import annotations
 
+import hmac
 import http
+import ipaddress
 import json
 import logging
+import os
 import sys
 import threading
 import time
@@ -38,7 +42,10 @@ MAX_INSTRUCTION_CHARS = 2000
 @dataclass
 class ServeConfig:
     checkpoint: str = cli.option(help="a .ckpt written by affordvla.fit, an exported policy folder or a DeepSpeed folder")
-    host: str = cli.option("127.0.0.1", "interface to bind (0.0.0.0: every interface; the server has no authentication)")
+    host: str = cli.option("127.0.0.1", "interface to bind; anything but loopback needs allow_remote=true")
+    allow_remote: bool = cli.option(False, "bind a non-loopback host (0.0.0.0: every interface); set a token too")
+    token_file: Optional[str] = cli.option(None, "a file whose first line is the shared token clients must send (or env "
+                                                 "AFFORDVLA_SERVE_TOKEN); null and no env: no token")
     port: int = cli.option(8000, "TCP port (0: any free port)")
     device: str = cli.option("cpu", "torch device of the policy (cpu, cuda, cuda:1)")
     num_steps: Optional[int] = cli.option(None, "flow-matching integration steps (null: the checkpoint's action_head.num_inference_steps)")
@@ -58,8 +65,9 @@ class PolicyServer:
 
     def __init__(self, policy, cfg, checkpoint: str | Path = "", host: str = "127.0.0.1", port: int = 0,
                  num_steps: int | None = None, max_request_bytes: int = 16 * 1024 * 1024, seed: int = 0,
-                 global_step: int | None = None, log_every: int = 100):
+                 global_step: int | None = None, log_every: int = 100, token: str | None = None):
         self.policy = policy
+        self.token = token or None
         self.cfg = cfg
         self.host, self.port = host, port
         self.num_steps = num_steps
@@ -68,6 +76,7 @@ class PolicyServer:
         ah = cfg.action_head
         self.state_dim, self.action_dim, self.chunk_size = int(ah.state_dim), int(ah.action_dim), int(ah.chunk_size)
         self.device = next(policy.parameters()).device
+        self.dtype = next(policy.parameters()).dtype
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
         self.lock = threading.Lock()
         self.log_every = log_every
@@ -95,6 +104,10 @@ class PolicyServer:
         images = obs.get("images")
         if not isinstance(images, dict):
             raise RequestError(f"observation.images must be a map view -> uint8[H, W, 3] for views {self.views}")
+        not_names = [k for k in images if not isinstance(k, str)]
+        if not_names:
+            raise RequestError(f"observation.images keys must be view names (str) from {self.views}; got "
+                               f"{', '.join(f'{type(k).__name__} {k!r}' for k in not_names[:4])}")
         missing = [v for v in self.views if v not in images]
         extra = [v for v in images if v not in self.views]
         if missing or extra:
@@ -117,13 +130,19 @@ class PolicyServer:
             raise RequestError(f"observation.state must be float[{self.state_dim}], got {desc}")
         if not np.isfinite(state).all():
             raise RequestError("observation.state has NaN or inf values")
+        with np.errstate(over="ignore"):
+            model_state = torch.from_numpy(state.astype(np.float32)).to(self.dtype)
+        if not torch.isfinite(model_state).all():  # float64 beyond the model's dtype becomes inf
+            bad = [i for i, ok in enumerate(torch.isfinite(model_state).tolist()) if not ok]
+            raise RequestError(f"observation.state{bad} overflow {str(self.dtype).replace('torch.', '')} "
+                               f"(|value| up to {float(np.abs(state).max()):.3g}); send the robot's state in its units")
         instr = obs.get("instruction")
         if not isinstance(instr, str) or not instr.strip():
             raise RequestError("observation.instruction must be a non-empty string")
         if len(instr) > MAX_INSTRUCTION_CHARS:
             raise RequestError(f"observation.instruction has {len(instr)} characters; the limit is {MAX_INSTRUCTION_CHARS}")
         return {"images": torch.from_numpy(np.stack(arrays)).permute(0, 3, 1, 2).contiguous(),
-                "state": torch.from_numpy(state.astype(np.float32)), "instruction": instr}
+                "state": model_state.float(), "instruction": instr}
 
     def infer(self, msg: dict) -> dict[str, Any]:
         obs = self._observation(msg)
@@ -137,6 +156,12 @@ class PolicyServer:
                 out = self.policy.predict_action(obs, num_steps=self.num_steps, generator=gen)
             infer_ms = (time.perf_counter() - t0) * 1e3
         actions = out["actions"][0].float().cpu().numpy().astype(np.float32)
+        if not np.isfinite(actions).all():  # never an action reply with NaN/inf in it
+            s = obs["state"]
+            raise RequestError(f"the policy produced a non-finite action chunk ({int((~np.isfinite(actions)).sum())} of "
+                               f"{actions.size} values) for this observation (state range [{float(s.min()):.3g}, "
+                               f"{float(s.max()):.3g}]); check the state's units against the training data's",
+                               code="non_finite_action")
         reply: dict[str, Any] = {"type": "action", "id": msg.get("id"), "actions": actions,
                                  "timing": {"infer_ms": infer_ms}}
         if msg.get("return_affordance") and "affordance_logits" in out:
@@ -166,8 +191,12 @@ class PolicyServer:
                                    "send smaller images (the policy resizes to "
                                    f"{self.metadata['image_size']})", code="too_large")
             msg = unpack(data)
+            if not isinstance(msg, dict):
+                raise RequestError(f"a request must be a map with a 'type' (infer, metadata, ping), got {type(msg).__name__}")
             msg_id = msg.get("id")
-            kind = msg["type"]
+            kind = msg.get("type")
+            if not isinstance(kind, str):
+                raise RequestError(f"a request needs 'type': infer, metadata or ping (got {kind!r})")
             if kind == "infer":
                 reply = self.infer(msg)
                 self.stats["requests"] += 1
@@ -203,10 +232,18 @@ class PolicyServer:
 
     def _health(self, connection, request):
         if request.path.rstrip("/") in ("/healthz", "/health"):
-            body = json.dumps({"status": "ok", "uptime_s": round(time.time() - self.started, 1),
-                               "requests": self.stats["requests"], "errors": self.stats["errors"],
-                               "checkpoint": self.metadata["checkpoint"]})
-            return connection.respond(http.HTTPStatus.OK, body + "\n")
+            health = {"status": "ok", "uptime_s": round(time.time() - self.started, 1),
+                      "requests": self.stats["requests"], "errors": self.stats["errors"]}
+            if self.token is None:  # with a token, nothing about the policy to an unauthenticated caller
+                health["checkpoint"] = self.metadata["checkpoint"]
+            return connection.respond(http.HTTPStatus.OK, json.dumps(health) + "\n")
+        if self.token is not None:  # refused before the websocket opens: no inference, no metadata
+            sent = request.headers.get("Authorization", "")
+            if not hmac.compare_digest(sent.encode(), f"Bearer {self.token}".encode()):
+                self.stats["refused"] = self.stats.get("refused", 0) + 1
+                log.warning("refused a client without the token (%s)", "no Authorization header" if not sent else "wrong token")
+                return connection.respond(http.HTTPStatus.UNAUTHORIZED, "the server needs its token: "
+                                          "PolicyClient(url, token=...) or env AFFORDVLA_SERVE_TOKEN\n")
         return None
 
     # ---- lifecycle --------------------------------------------------------------------------
@@ -241,13 +278,37 @@ class PolicyServer:
 
 def server_from_checkpoint(path: str | Path, host: str = "127.0.0.1", port: int = 0, device: str = "cpu",
                            num_steps: int | None = None, max_request_bytes: int = 16 * 1024 * 1024,
-                           seed: int = 0) -> PolicyServer:
+                           seed: int = 0, token: str | None = None) -> PolicyServer:
     from affordvla.inference.checkpoint import checkpoint_summary, load_policy
 
     policy, cfg = load_policy(path, device=device)
     step = checkpoint_summary(path)[1]
     return PolicyServer(policy, cfg, checkpoint=str(path), host=host, port=port, num_steps=num_steps,
-                        max_request_bytes=max_request_bytes, seed=seed, global_step=step)
+                        max_request_bytes=max_request_bytes, seed=seed, global_step=step, token=token)
+
+
+def is_loopback(host: str) -> bool:
+    if host in ("localhost", "ip6-localhost"):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host name: loopback only if it is one of the above
+        return False
+
+
+def read_token(token_file: str | None) -> str | None:
+    """The shared token: the first line of ``token_file``, else env AFFORDVLA_SERVE_TOKEN, else None."""
+    if token_file is not None:
+        path = Path(token_file).expanduser()
+        if not path.is_file():
+            raise ConfigError(f"token_file={token_file!r} does not exist (a file whose first line is the token)")
+        lines = path.read_text().splitlines()
+        token = lines[0].strip() if lines else ""
+        if len(token) < 16:
+            raise ConfigError(f"token_file={token_file!r}: the token on its first line has {len(token)} characters; "
+                              "use at least 16 (e.g. python -c 'import secrets; print(secrets.token_urlsafe(32))')")
+        return token
+    return os.environ.get("AFFORDVLA_SERVE_TOKEN") or None
 
 
 def _serve(cfg: ServeConfig) -> int:
@@ -255,16 +316,28 @@ def _serve(cfg: ServeConfig) -> int:
         raise ConfigError(f"checkpoint={cfg.checkpoint!r} does not exist (a .ckpt written by affordvla.fit)")
     if cfg.max_request_mb <= 0:
         raise ConfigError(f"max_request_mb={cfg.max_request_mb}: must be > 0")
+    remote = not is_loopback(cfg.host)
+    if remote and not cfg.allow_remote:
+        raise ConfigError(f"host={cfg.host!r} is not a loopback address: other machines could send this policy "
+                          "observations and drive a robot with its actions; pass allow_remote=true to mean it (and "
+                          "token_file=... so that only your clients get answers), or host=127.0.0.1")
+    token = read_token(cfg.token_file)
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     server = server_from_checkpoint(cfg.checkpoint, cfg.host, cfg.port, cfg.device, cfg.num_steps,
-                                    int(cfg.max_request_mb * 1024 * 1024), cfg.seed)
+                                    int(cfg.max_request_mb * 1024 * 1024), cfg.seed, token=token)
     server.log_every = cfg.log_every
     server.start()
     m = server.metadata
     print(f"affordvla.serve: {cfg.checkpoint} (step {m['global_step']}) on {server.url}  views={m['views']} "
           f"state_dim={m['state_dim']} action_dim={m['action_dim']} chunk={m['chunk_size']}  "
           f"health: http://{server.host}:{server.port}/healthz", flush=True)
+    if remote:
+        who = ("every host that can route to this machine" if cfg.host in ("0.0.0.0", "::")
+               else f"every host that can reach {cfg.host}")
+        print(f"affordvla.serve: listening beyond this machine: {who} on port {server.port} can connect; "
+              + ("clients must send the shared token" if token else "NO token is set: anyone who connects gets actions"),
+              flush=True)
     try:
         while True:
             time.sleep(3600)

@@ -31,6 +31,7 @@ import numpy as np
 from PIL import Image
 
 from affordvla.utils.io import atomic_write_bytes
+from affordvla.utils.masks import mask_from_image, read_mask
 
 
 @dataclass(frozen=True)
@@ -146,38 +147,23 @@ def write_mask_png(path: str | Path, mask: np.ndarray) -> None:
 
 
 def read_mask_png(path: str | Path, hw: tuple[int, int] | None = None) -> np.ndarray:
-    """Bool ``[H, W]``: foreground pixels (> 127, SPEC's rule, the same as the training loader) of
-    the PNG at ``path`` (any mode; colour -> any channel).
+    """Bool ``[H, W]``: the foreground of the mask file at ``path``, by the rule every reader shares
+    (:mod:`affordvla.utils.masks`: 0/255, 0/1, bool and palette PNGs give the same mask).
 
     Raises ``FileNotFoundError`` when missing, ``ValueError`` when unreadable or (with ``hw``)
     of another size.
     """
-    path = Path(path)
-    try:
-        with Image.open(path) as img:
-            img.load()
-            arr = np.asarray(img)
-    except FileNotFoundError:
-        raise
-    except Exception as exc:  # PIL raises several types for corrupt files
-        raise ValueError(f"mask file {path} is unreadable ({type(exc).__name__}: {exc})") from exc
-    if arr.dtype == bool:  # mode "1"
-        arr = arr.astype(np.uint8) * 255
-    if arr.ndim == 3:
-        arr = arr[..., :3].max(axis=-1)
-    if hw is not None and tuple(arr.shape[:2]) != tuple(hw):
-        raise ValueError(f"mask file {path} is {arr.shape[0]}x{arr.shape[1]} but the frame is {hw[0]}x{hw[1]}")
-    return arr > 127
+    return read_mask(path, hw)
 
 
 def probe_mask_png(path: str | Path, hw: tuple[int, int]) -> bool | None:
     """``None`` unless ``path`` is a readable single-channel PNG of size ``hw`` (``(H, W)``);
-    otherwise whether the mask is empty (no pixel > 127, the loader's rule)."""
+    otherwise whether the mask is empty (the loaders' rule, :mod:`affordvla.utils.masks`)."""
     try:
         with Image.open(path) as img:
             if img.format != "PNG" or img.mode not in ("L", "1") or img.size != (hw[1], hw[0]):
                 return None
-            arr = np.asarray(img)  # decodes the whole file: a truncated one fails here
+            img.load()  # decodes the whole file: a truncated one fails here
+            return not bool(mask_from_image(img).any())
     except Exception:
         return None
-    return not bool((arr.astype(np.uint8) * 255 if arr.dtype == bool else arr).max() > 127)
