@@ -69,6 +69,10 @@ def run(cfg: DictConfig, run_dir: Path | None = None) -> dict:
     if cfg.dry_run:
         return dry_run(cfg, run_dir)
     ckpt_path, run_dir = _resume_target(cfg, run_dir)
+    if ckpt_path is not None and int(os.environ.get("LOCAL_RANK", os.environ.get("RANK", "0")) or 0) == 0:
+        from affordvla.training.resume import remove_stale_checkpoint_temps
+
+        remove_stale_checkpoint_temps(run_dir / "checkpoints")
     if cfg.record.enabled:
         _record_dataset(cfg, run_dir)
     schedule = validate(cfg)

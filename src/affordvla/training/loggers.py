@@ -12,12 +12,25 @@ from lightning.pytorch.loggers.logger import rank_zero_experiment
 
 
 class _ContinuingWriter(ExperimentWriter):
-    """Keeps the rows of an existing ``metrics.csv`` up to ``keep_until_step`` (the resumed
-    checkpoint's step; later rows were logged after it and are logged again) and appends."""
+    """Keeps the rows of an existing ``metrics.csv`` logged before the resumed checkpoint and appends.
+
+    A checkpoint at global step ``s`` is saved after the batches that log steps ``0 .. s-1``; rows
+    with step ``>= s`` were logged after it (by a run that went on, then died) and the resumed run
+    logs them again, so they go, except ``sim_eval/*`` rows at ``s`` itself: the evaluation of that
+    very checkpoint, which the resumed run does not repeat. Each step's rows then appear once."""
 
     def __init__(self, log_dir: str, keep_until_step: int) -> None:
         self.keep_until_step = int(keep_until_step)
         super().__init__(log_dir)
+
+    def _keep(self, row: dict) -> bool:
+        if not row.get("step"):
+            return True
+        step = int(float(row["step"]))
+        if step < self.keep_until_step:
+            return True
+        logged = [k for k, v in row.items() if v not in ("", None) and k not in ("step", "epoch")]
+        return step == self.keep_until_step and bool(logged) and all(k.startswith("sim_eval/") for k in logged)
 
     def _check_log_dir_exists(self) -> None:
         path = Path(self.metrics_file_path)
@@ -26,7 +39,7 @@ class _ContinuingWriter(ExperimentWriter):
         with open(path, newline="") as fh:
             reader = csv.DictReader(fh)
             keys = list(reader.fieldnames or [])
-            rows = [r for r in reader if not r.get("step") or int(float(r["step"])) <= self.keep_until_step]
+            rows = [r for r in reader if self._keep(r)]
         tmp = path.with_name(f".{path.name}.tmp")
         with open(tmp, "w", newline="") as fh:
             writer = csv.DictWriter(fh, fieldnames=keys)

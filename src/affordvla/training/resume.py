@@ -195,3 +195,30 @@ def find_resume_checkpoint(run_dir: Path, name: str, runs_root: Path | None = No
 
 __all__ = ["ExactResume", "StepCheckpoint", "AtomicCheckpointIO", "capture_rng", "restore_rng", "find_resume_checkpoint", "stored_run_info",
            "RNG_KEY", "RUN_KEY"]
+
+
+#: what an interrupted save leaves beside its target: AtomicCheckpointIO's ``.<name>.<random>.tmp``
+#: files and the DeepSpeed strategy's ``.<name>.tmp`` folders
+STALE_PATTERNS = (".*.ckpt.*.tmp", ".*.ckpt.tmp")
+
+
+def remove_stale_checkpoint_temps(ckpt_dir: Path) -> list[tuple[Path, int]]:
+    """Delete the temporary files and folders a run killed while saving left in ``ckpt_dir``
+    (never a checkpoint: their names start with a dot and end in ``.tmp``). Returns (path, bytes)."""
+    import shutil
+
+    removed: list[tuple[Path, int]] = []
+    if not ckpt_dir.is_dir():
+        return removed
+    for pattern in STALE_PATTERNS:
+        for path in sorted(ckpt_dir.glob(pattern)):
+            if path.is_dir():
+                size = sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                size = path.stat().st_size
+                path.unlink(missing_ok=True)
+            removed.append((path, size))
+    for path, size in removed:
+        log.warning("removed %s (%.1f MB), left by a run killed while saving a checkpoint", path, size / 1e6)
+    return removed
