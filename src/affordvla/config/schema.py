@@ -290,10 +290,16 @@ class DataConfig:
     modality: ModalityConfig = field(default_factory=ModalityConfig)
     #: fraction of episodes held out for validation (lerobot), seeded
     val_fraction: float = 0.1
-    #: drop frames that fail validation (NaN/inf, bad mask) instead of failing; the count is logged
+    #: drop frames that fail validation (NaN/inf, bad mask) instead of failing, and skip frames that fail
+    #: to decode at training time (the next sample is served); the counts are logged
     skip_bad_frames: bool = False
+    #: with skip_bad_frames: past this many frames that failed to decode at training time, the run stops
+    max_bad_frames: int = 100
     #: the start-up validation pass opens every mask PNG header and checks video frame counts
     check_files: bool = True
+    #: the start-up pass also decodes every video frame and reads every mask (python -m affordvla.validate
+    #: data.deep_check=true); slower, finds damaged video packets before training meets them
+    deep_check: bool = False
     #: synthetic: training samples
     num_train_samples: int = 512
     #: synthetic: validation samples

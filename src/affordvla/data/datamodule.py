@@ -114,13 +114,20 @@ class LeRobotDataModule(L.LightningDataModule):
         for reader, src in zip(self.readers, self.cfg.sources):
             rep = validate_source(reader, src, self.cfg.modality, self.cfg.views, self.cfg.mask_keys,
                                   action_dim=self.action_cfg.action_dim, state_dim=self.action_cfg.state_dim,
-                                  check_files=self.cfg.check_files, image_size=self.cfg.image_size)
+                                  check_files=self.cfg.check_files, image_size=self.cfg.image_size,
+                                  deep=self.cfg.deep_check)
             rep.raise_if_failed(self.cfg.skip_bad_frames)
             if rep.bad_rows:
                 log.warning("%s: skipping %d bad frames (data.skip_bad_frames=true): %s", reader.root, len(rep.bad_rows),
                             "; ".join(str(p) for p in rep.problems[:3]))
             reports.append(rep)
         self.reports = reports
+
+    def bad_frames_skipped(self) -> int:
+        """Frames that failed to decode during training and were skipped (data.skip_bad_frames)."""
+        if self._built is None:
+            return 0
+        return sum(ds.bad_frames_skipped for split in self._built for ds in split)
 
     def _datasets(self):
         from affordvla.data.lerobot_dataset import LeRobotChunkDataset
@@ -130,7 +137,8 @@ class LeRobotDataModule(L.LightningDataModule):
             train, val = [], []
             for reader, src, (tr, va), rep in zip(self.readers, self.cfg.sources, self.splits, self.reports):
                 kw = dict(chunk_size=self.action_cfg.chunk_size, mask_keys=self.cfg.mask_keys, image_size=self.cfg.image_size,
-                          exclude_rows=rep.bad_rows)
+                          exclude_rows=rep.bad_rows, skip_bad_frames=self.cfg.skip_bad_frames,
+                          max_bad_frames=self.cfg.max_bad_frames)
                 train.append(LeRobotChunkDataset(reader, src, self.cfg.modality, self.cfg.views, tr, **kw))
                 val.append(LeRobotChunkDataset(reader, src, self.cfg.modality, self.cfg.views, va, **kw))
             if self.cfg.cache == "memory":

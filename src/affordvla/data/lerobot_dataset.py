@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import math
+import multiprocessing as mp
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -22,9 +23,9 @@ from PIL import Image
 from torch.utils.data import Dataset
 
 from affordvla.config.schema import DatasetSourceConfig, ModalityConfig
-from affordvla.data.lerobot import DatasetFormatError, LeRobotReader
+from affordvla.data.lerobot import DatasetFormatError, DatasetFrameError, LeRobotReader
 from affordvla.data.normalize import stats_from_arrays
-from affordvla.utils.masks import faint_pixels, mask_from_image
+from affordvla.utils.masks import faint_pixels, mask_from_image, read_mask
 
 log = logging.getLogger("affordvla.data")
 _FAINT_WARNED: set[Path] = set()  # one warning per mask file and process
@@ -107,8 +108,10 @@ def validate_source(
     state_dim: int,
     check_files: bool = True,
     image_size: int | None = 0,
+    deep: bool = False,
 ) -> ValidationReport:
-    """Check one dataset against the config; frame-level problems mark rows in ``bad_rows``."""
+    """Check one dataset against the config; frame-level problems mark rows in ``bad_rows``.
+    ``deep``: also decode every video frame and read every mask (what training will read)."""
     rep = ValidationReport(str(reader.root))
     info = str(reader.root / "meta" / "info.json")
 
@@ -166,25 +169,71 @@ def validate_source(
     mroot = mask_root_of(source)
     sizes = {v: reader.frame_hw(cam) for v, cam in cameras.items()}
     seen: set[str] = set()
+    annotated = _annotation_meta(mroot, reader.root)
     for key, cols in _mask_columns(reader, modality, views, mask_keys).items():
         for view, col in zip(views, cols):
             if col in seen:
                 continue
             seen.add(col)
             paths = reader.column(col)
+            empty = 0
             for row, rel in enumerate(paths):
                 if not rel:
                     continue
                 path = mroot / str(rel)
                 problem = _check_mask_file(path, sizes[view])
+                if problem is None and deep:
+                    try:
+                        empty += int(not read_mask(path, sizes[view]).any())
+                    except (OSError, ValueError) as exc:
+                        problem = str(exc)
                 if problem:
                     rep.problems.append(Problem(problem, file=str(path), episode=int(ep_of_row[row]), frame=int(frame_of_row[row]),
                                                 fix="re-run python -m affordvla.annotate (it redoes missing or bad masks)"))
                     rep.bad_rows.add(row)
+            said = (annotated.get("empty_masks") or {}).get(view) if col.startswith(f"{modality.masks.get(key, '')}.") else None
+            if deep and said is not None and empty > int(said):
+                rep.problems.append(Problem(
+                    f"{col}: {empty} masks read as empty, but the annotation (meta/affordance.json) recorded {said}; "
+                    "the mask files were rewritten in an encoding the loader reads as empty", file=str(mroot),
+                    fix="write masks as 0/255, 0/1, bool or palette PNGs, or re-run python -m affordvla.annotate"))
     for cam in cameras.values():
         if cam in reader.video_keys:
             check_video_frames(reader, cam, rep)
+            if deep:
+                decode_every_frame(reader, cam, rep)
     return rep
+
+
+def _annotation_meta(mask_root: Path, root: Path) -> dict:
+    import json
+
+    for path in (root / "meta" / "affordance.json", mask_root.parent / "meta" / "affordance.json"):
+        if path.is_file():
+            try:
+                return json.loads(path.read_text())
+            except (OSError, ValueError):
+                return {}
+    return {}
+
+
+def decode_every_frame(reader: LeRobotReader, key: str, rep: ValidationReport) -> None:
+    """Decode every frame of camera ``key``, episode by episode in time order (the deep check);
+    a frame that fails is a problem naming file, episode and frame, and its row goes to ``bad_rows``."""
+    for ep in reader.episodes:
+        rows = np.arange(ep.start, ep.start + ep.length)
+        try:
+            reader.frames(key, rows)
+            continue
+        except DatasetFormatError:
+            pass
+        for row in rows.tolist():  # find exactly which frames fail
+            try:
+                reader.frames(key, [row])
+            except DatasetFormatError as exc:
+                rep.problems.append(Problem(f"{key}: {exc}", file=str(reader.video_path(key, row)), episode=ep.index,
+                                            frame=row - ep.start, fix="re-encode the episode's video from its source frames"))
+                rep.bad_rows.add(int(row))
 
 
 def check_video_frames(reader: LeRobotReader, key: str, rep: ValidationReport) -> None:
@@ -194,10 +243,23 @@ def check_video_frames(reader: LeRobotReader, key: str, rep: ValidationReport) -
     from affordvla.data.lerobot import VideoDecoder
 
     decoders: dict[Path, VideoDecoder] = {}
+    unreadable: dict[Path, str] = {}
     for ep in reader.episodes:
         rows = range(ep.start, ep.start + ep.length)
         path = reader.video_path(key, ep.start)
-        dec = decoders.setdefault(path, VideoDecoder(path, tolerance_s=reader.tolerance_s))
+        if path not in decoders and path not in unreadable:
+            try:
+                dec = VideoDecoder(path, tolerance_s=reader.tolerance_s)
+                dec.num_frames  # opens and indexes the file
+                decoders[path] = dec
+            except DatasetFormatError as exc:
+                unreadable[path] = str(exc)
+        if path in unreadable:
+            rep.problems.append(Problem(f"{key}: {unreadable[path]}", file=str(path), episode=ep.index,
+                                        fix="restore or re-encode the video"))
+            rep.bad_rows.update(rows)
+            continue
+        dec = decoders[path]
         missing = []
         for row in rows:
             try:
@@ -258,8 +320,13 @@ class LeRobotChunkDataset(Dataset):
         mask_keys: Sequence[str] = (),
         image_size: int | None = None,
         exclude_rows: set[int] | frozenset[int] = frozenset(),
+        skip_bad_frames: bool = False,
+        max_bad_frames: int = 100,
     ) -> None:
         self.reader = reader
+        self.skip_bad_frames, self.max_bad_frames = bool(skip_bad_frames), int(max_bad_frames)
+        # frames that failed to decode while training, shared with forked DataLoader workers
+        self._bad_frames = mp.get_context("fork").Value("i", 0)
         self.root = Path(source.root)
         self.mask_root = mask_root_of(source)
         self.modality = modality
@@ -378,7 +445,44 @@ class LeRobotChunkDataset(Dataset):
     def cached(self) -> bool:
         return getattr(self, "_cache", None) is not None
 
+    @property
+    def bad_frames_skipped(self) -> int:
+        """Frames that failed to decode at training time and were skipped (every worker's)."""
+        return int(self._bad_frames.value)
+
+    def __getstate__(self) -> dict:  # spawned workers: a local count (forked ones share the parent's)
+        state = dict(self.__dict__)
+        state["_bad_frames"] = int(self._bad_frames.value)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        count = state.pop("_bad_frames")
+        self.__dict__.update(state)
+        self._bad_frames = mp.get_context("fork").Value("i", count)
+
     def __getitem__(self, i: int) -> dict:
+        """The sample at ``i``; a frame that fails to decode raises an error naming the file, camera,
+        episode and frame, or (``skip_bad_frames``) is counted and the next sample is served."""
+        for attempt in range(len(self)):
+            try:
+                return self._item((i + attempt) % len(self))
+            except DatasetFrameError as exc:
+                if not self.skip_bad_frames:
+                    raise
+                with self._bad_frames.get_lock():
+                    self._bad_frames.value += 1
+                    n = self._bad_frames.value
+                if n > self.max_bad_frames:
+                    raise DatasetFormatError(
+                        f"{n} frames of {self.reader.root} failed to decode during training, more than "
+                        f"data.max_bad_frames={self.max_bad_frames}; the last: {exc}",
+                        fix="re-encode the damaged videos (python -m affordvla.validate data.deep_check=true lists every "
+                            "bad frame) or raise data.max_bad_frames") from None
+                log.warning("skipped a frame that failed to decode (%d so far; data.max_bad_frames=%d): %s",
+                            n, self.max_bad_frames, exc)
+        raise DatasetFormatError(f"{self.reader.root}: no sample of this split could be read")
+
+    def _item(self, i: int) -> dict:
         row = int(self.rows[i])
         end = int(self.episode_end[i])
         cache = getattr(self, "_cache", None)

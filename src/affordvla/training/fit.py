@@ -101,6 +101,11 @@ def run(cfg: DictConfig, run_dir: Path | None = None) -> dict:
     # weights_only: a checkpoint holds tensors and plain containers only; nothing arbitrary is unpickled
     trainer.fit(module, datamodule=datamodule, ckpt_path=str(ckpt_path) if ckpt_path else None, weights_only=True)
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if getattr(v, "numel", lambda: 1)() == 1}
+    skipped = getattr(datamodule, "bad_frames_skipped", lambda: 0)()
+    if skipped:
+        metrics["data/bad_frames_skipped"] = float(skipped)
+        log.warning("%d frame(s) failed to decode during training and were skipped (data.skip_bad_frames=true; "
+                    "each is named in the log above)", skipped)
     result: dict = {"run_dir": str(run_dir)}
     if cfg.report.enabled and trainer.is_global_zero:
         metrics.update(_final_validation(trainer, module, datamodule))

@@ -9,7 +9,7 @@ The ``lerobot`` package itself is not a dependency (it pins an older torch); too
 checks interoperability from a side venv (tools/setup_lerobot_venv.sh).
 """
 
-from .errors import DatasetFormatError
+from .errors import DatasetFormatError, DatasetFrameError
 from .reader import Episode, LeRobotReader
 from .strings import add_string_columns
 from .video import VideoDecoder, encode_video
@@ -20,6 +20,7 @@ __all__ = [
     "LeRobotWriter",
     "Episode",
     "DatasetFormatError",
+    "DatasetFrameError",
     "add_string_columns",
     "encode_video",
     "VideoDecoder",

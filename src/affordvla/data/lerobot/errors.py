@@ -22,3 +22,12 @@ class DatasetFormatError(InputError):
         super().__init__(" ".join(parts))
         self.path = Path(path) if path is not None else None
         self.fix = fix
+
+
+class DatasetFrameError(DatasetFormatError):
+    """One frame could not be read (a damaged video packet, a missing frame): ``label`` names the
+    camera, episode and frame. ``data.skip_bad_frames=true`` turns it into a counted skip."""
+
+    def __init__(self, message: str, *, path: str | Path | None = None, fix: str | None = None, label: str = "") -> None:
+        super().__init__(message, path=path, fix=fix)
+        self.label = label

@@ -119,6 +119,45 @@ def _scalar_to_numpy(arr: pa.Array) -> np.ndarray:
     return out
 
 
+def _read_parquet(path: Path, what: str, columns: list[str] | None = None, schema_only: bool = False):
+    """A parquet table (or schema) whose read failure names the file and what it holds."""
+    try:
+        return pq.read_schema(path) if schema_only else pq.read_table(path, columns=columns)
+    except (OSError, pa.ArrowException, ValueError) as exc:
+        raise DatasetFormatError(f"cannot read {what} {path} ({type(exc).__name__}: {exc})", path=path,
+                                 fix=f"restore {path.name} from the dataset's source (it is truncated or damaged)") from None
+
+
+def _check_widths(table: pa.Table, path: Path, features: dict[str, dict]) -> None:
+    """Every row of a numeric feature has the width meta/info.json declares (a ragged or narrower
+    row would fail the first training step, after the model is built)."""
+    import pyarrow.compute as pc
+
+    for name in table.column_names:
+        ft = features.get(name) or {}
+        shape = list(ft.get("shape") or [])
+        if ft.get("dtype") in ("video", "image", "string") or len(shape) != 1:
+            continue
+        col = table.column(name)
+        if not _is_list(col.type):
+            if shape[0] != 1:
+                raise DatasetFormatError(
+                    f"{path}: column {name!r} holds scalars but meta/info.json declares shape {shape}", path=path,
+                    fix=f"write {name} as a list of {shape[0]} values per row, or correct its shape in meta/info.json")
+            continue
+        lengths = pc.list_value_length(col.combine_chunks()).to_numpy(zero_copy_only=False)
+        bad = np.flatnonzero(lengths != shape[0])
+        if bad.size:
+            r = int(bad[0])
+            where = ", ".join(f"{k} {table.column(k)[r].as_py()}" for k in ("episode_index", "frame_index")
+                              if k in table.column_names)
+            widths = sorted({int(x) for x in np.unique(lengths[bad]) if x == x})
+            raise DatasetFormatError(
+                f"{path}: column {name!r} has {bad.size} row(s) of width {widths} but meta/info.json declares shape "
+                f"{shape} (first: row {r}{', ' + where if where else ''})", path=path,
+                fix=f"rewrite {name} with {shape[0]} values in every row, or correct its shape in meta/info.json")
+
+
 class LeRobotReader:
     """A LeRobot dataset folder (codebase v3.0 or v2.1) read with pyarrow + PyAV."""
 
@@ -197,11 +236,7 @@ class LeRobotReader:
         needed = [k for k, ft in self.features.items() if ft.get("dtype") != "video"]
         tables = []
         for path in files:
-            try:
-                schema = pq.read_schema(path)
-            except (OSError, pa.ArrowException) as exc:
-                raise DatasetFormatError(f"cannot read parquet {path}: {exc}", path=path,
-                                         fix="restore the data file") from exc
+            schema = _read_parquet(path, "data parquet", schema_only=True)
             missing = [k for k in needed if k not in schema.names]
             if missing:
                 raise DatasetFormatError(
@@ -210,7 +245,9 @@ class LeRobotReader:
                     fix="write those columns to every data file (add_string_columns for strings) "
                     "or remove the features from meta/info.json",
                 )
-            tables.append(pq.read_table(path))
+            table = _read_parquet(path, "data parquet")
+            _check_widths(table, path, self.features)
+            tables.append(table)
         if not tables:
             raise DatasetFormatError(f"no data parquet files under {self.root / DATA_DIR}",
                                      path=self.root / DATA_DIR, fix="restore the data/ folder")
@@ -299,7 +336,7 @@ class LeRobotReader:
         if not tasks_path.is_file():
             raise DatasetFormatError(f"missing {tasks_path}", path=tasks_path,
                                      fix="restore meta/tasks.parquet (task text -> task_index)")
-        tasks_table = pq.read_table(tasks_path)
+        tasks_table = _read_parquet(tasks_path, "the task table")
         if "task_index" not in tasks_table.column_names:
             raise DatasetFormatError(f"{tasks_path} has no task_index column", path=tasks_path,
                                      fix="restore meta/tasks.parquet")
@@ -322,13 +359,13 @@ class LeRobotReader:
                                      fix="restore meta/episodes/ (written by LeRobot's finalize())")
         rows: list[dict] = []
         for path in ep_files:
-            names = pq.read_schema(path).names
+            names = _read_parquet(path, "episode metadata", schema_only=True).names
             keep = [n for n in names if not n.startswith("stats/")]
             for col in ("episode_index", "length", "data/chunk_index", "data/file_index"):
                 if col not in keep:
                     raise DatasetFormatError(f"episode metadata {path} has no {col!r} column", path=path,
                                              fix="restore meta/episodes/ as LeRobot writes it")
-            rows.extend(pq.read_table(path, columns=keep).to_pylist())
+            rows.extend(_read_parquet(path, "episode metadata", columns=keep).to_pylist())
         data_tpl = self.info.get("data_path") or "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
         referenced = []
         for r in rows:

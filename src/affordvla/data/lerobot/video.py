@@ -23,7 +23,7 @@ import numpy as np
 from av.video.reformatter import VideoReformatter
 
 from ._common import commit, temp_path_beside
-from .errors import DatasetFormatError
+from .errors import DatasetFormatError, DatasetFrameError
 
 # SVT-AV1 prints a banner and warnings to stderr at its default log level; keep errors only.
 os.environ.setdefault("SVT_LOG", "1")
@@ -265,10 +265,11 @@ class VideoDecoder:
             )
         try:
             container = av.open(str(self.path), mode="r")
-        except av.error.FFmpegError as exc:
+        except (av.error.FFmpegError, UnicodeError, EOFError) as exc:  # damaged headers or metadata tags
             raise DatasetFormatError(
-                f"cannot open video {self.path}: {exc}", path=self.path, fix="re-encode or restore the file"
-            ) from exc
+                f"cannot open video {self.path} ({type(exc).__name__}: {exc})", path=self.path,
+                fix="re-encode or restore the file"
+            ) from None
         if not container.streams.video:
             container.close()
             raise DatasetFormatError(f"no video stream in {self.path}", path=self.path,
@@ -300,10 +301,14 @@ class VideoDecoder:
             self.width, self.height = stream.codec_context.width, stream.codec_context.height
             self.codec_name = stream.codec_context.name
             entries = []
-            for packet in container.demux(stream):
-                if packet.pts is None or packet.size == 0:
-                    continue
-                entries.append((int(packet.pts), bool(packet.is_keyframe)))
+            try:
+                for packet in container.demux(stream):
+                    if packet.pts is None or packet.size == 0:
+                        continue
+                    entries.append((int(packet.pts), bool(packet.is_keyframe)))
+            except (av.error.FFmpegError, EOFError) as exc:
+                raise DatasetFormatError(f"cannot read the packets of video {self.path} ({type(exc).__name__}: {exc})",
+                                         path=self.path, fix="the video is damaged: re-encode it") from None
         finally:
             container.close()
         if not entries:
@@ -448,7 +453,18 @@ class VideoDecoder:
         idx = [self.frame_index(float(t), label=labels[i] if labels else "") for i, t in enumerate(times)]
         imgs: list[np.ndarray | None] = [None] * len(idx)
         for pos in sorted(range(len(idx)), key=lambda p: idx[p]):
-            imgs[pos] = self._get_index(idx[pos])
+            where = labels[pos] if labels else f"{float(times[pos]):.6f} s"
+            try:
+                imgs[pos] = self._get_index(idx[pos])
+            except DatasetFormatError as exc:
+                raise DatasetFrameError(f"{exc} [{where}]", path=self.path, label=where) from None
+            except (av.error.FFmpegError, EOFError, ValueError, IndexError) as exc:  # damaged packets
+                self._gen, self._last = None, None  # the decoder's position is unknown after an error
+                raise DatasetFrameError(
+                    f"cannot decode the frame at {where} in {self.path} ({type(exc).__name__}: {exc})",
+                    path=self.path, label=where,
+                    fix="the video is damaged: re-encode it from its source frames, or set data.skip_bad_frames=true "
+                        "to skip such frames (counted; the run stops past data.max_bad_frames)") from None
         if not imgs:
             return np.empty((0, self.height, self.width, 3), dtype=np.uint8)
         return np.stack(imgs)
