@@ -14,3 +14,9 @@ class InputError(ValueError):
 class ConfigError(InputError):
     """An unknown key, a value of the wrong type or outside its choices, a missing required key,
     or an inconsistent combination of keys, in any command's config or command line."""
+
+
+class CheckpointError(InputError):
+    """A checkpoint that cannot be used: unreadable (truncated, not a checkpoint), without the
+    metadata affordvla stores, with weights that do not fit the model its config builds, or with
+    non-finite weights. The message names the file."""

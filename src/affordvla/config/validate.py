@@ -43,6 +43,13 @@ def validate(cfg: DictConfig, check_data_paths: bool = True) -> TrainingSchedule
         raise ConfigError(f"resume=auto and ckpt_path={cfg.ckpt_path!r} both say where to resume from; set only one")
     if cfg.ckpt_path and not Path(cfg.ckpt_path).exists():
         raise ConfigError(f"ckpt_path={cfg.ckpt_path!r} does not exist (resume needs a checkpoint written by affordvla.fit)")
+    if cfg.ckpt_path and Path(cfg.ckpt_path).is_file():
+        import zipfile
+
+        if not zipfile.is_zipfile(cfg.ckpt_path):  # torch.save writes a zip: its central directory is at the end
+            raise ConfigError(f"ckpt_path={cfg.ckpt_path!r} is not a readable checkpoint ({Path(cfg.ckpt_path).stat().st_size} "
+                              "bytes, no zip directory: truncated, or not a checkpoint); resume from another one "
+                              "(checkpoints/last.ckpt or an earlier step)")
     t = cfg.trainer
     if t.strategy.startswith("deepspeed"):
         if t.strategy != "deepspeed":

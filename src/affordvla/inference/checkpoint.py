@@ -12,6 +12,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from affordvla.config.schema import FitConfig
+from affordvla.errors import CheckpointError
 from affordvla.models.build import CHECKPOINT_KEY
 
 log = logging.getLogger("affordvla")
@@ -25,9 +26,19 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
         path = consolidated_path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
-    ckpt = torch.load(str(path), map_location="cpu", weights_only=True)
-    if CHECKPOINT_KEY not in ckpt:
-        raise KeyError(f"{path}: no '{CHECKPOINT_KEY}' metadata; not an affordvla checkpoint")
+    try:
+        ckpt = torch.load(str(path), map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - zip, pickle and EOF errors of a damaged or foreign file
+        size = path.stat().st_size
+        raise CheckpointError(f"cannot read checkpoint {path} ({size} bytes; {type(exc).__name__}: "
+                              f"{str(exc).splitlines()[0][:200] if str(exc) else 'no data'}): it is truncated "
+                              "(a copy or a save that did not finish) or not a checkpoint; use another one, e.g. "
+                              "checkpoints/last.ckpt or an earlier step") from None
+    if not isinstance(ckpt, dict) or CHECKPOINT_KEY not in ckpt:
+        raise CheckpointError(f"{path}: no '{CHECKPOINT_KEY}' metadata (config, normalisation stats): not a "
+                              "checkpoint written by affordvla.fit")
+    if "state_dict" not in ckpt:
+        raise CheckpointError(f"{path}: no 'state_dict' (weights) in the checkpoint")
     return ckpt
 
 
@@ -69,14 +80,31 @@ def _policy_from(meta: dict[str, Any], state: dict[str, torch.Tensor], where: st
     from affordvla.models.build import build_policy
     from affordvla.models.tokenizer import tokenizer_fingerprint
 
+    lacking = [k for k in ("config", "norm_stats", "tokenizer_fingerprint") if k not in meta]
+    if lacking:
+        raise CheckpointError(f"{where}: the checkpoint's metadata lacks {lacking}; it cannot be served without "
+                              "them (retrain, or re-save with affordvla.fit)")
     cfg = stored_config(meta["config"])
-    stats = {k: {s: v[s] for s in ("min", "max", "mean", "std")} for k, v in meta["norm_stats"].items()}
+    try:
+        stats = {k: {s: v[s] for s in ("min", "max", "mean", "std")} for k, v in meta["norm_stats"].items()}
+    except (KeyError, TypeError, AttributeError) as exc:
+        raise CheckpointError(f"{where}: malformed norm_stats in the checkpoint ({exc!r})") from None
     policy = build_policy(cfg, stats)
     if tokenizer_fingerprint(policy.backbone.tokenizer) != meta["tokenizer_fingerprint"]:
-        raise ValueError(f"{where}: the tokenizer rebuilt here differs from the one the checkpoint was trained with")
+        raise CheckpointError(f"{where}: the tokenizer rebuilt here differs from the one the checkpoint was trained with")
+    own = policy.state_dict()
+    wrong = [f"{k} {list(v.shape)} (model: {list(own[k].shape)})" for k, v in state.items()
+             if k in own and tuple(v.shape) != tuple(own[k].shape)]
+    if wrong:
+        raise CheckpointError(f"{where}: {len(wrong)} weight(s) do not fit the model its config builds, e.g. "
+                              f"{'; '.join(wrong[:3])}; the file was edited or its config does not match its weights")
     missing, unexpected = policy.load_state_dict(state, strict=False)
     if missing or unexpected:
-        raise KeyError(f"{where}: state dict mismatch; missing {missing[:5]}, unexpected {unexpected[:5]}")
+        raise CheckpointError(f"{where}: state dict mismatch; missing {missing[:5]}, unexpected {unexpected[:5]}")
+    bad = [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    if bad:
+        raise CheckpointError(f"{where}: {len(bad)} weight tensor(s) hold NaN/inf (e.g. {bad[:3]}): the run diverged "
+                              "before this checkpoint; use an earlier one")
     return policy.to(device).eval(), cfg
 
 
