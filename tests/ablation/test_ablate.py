@@ -360,6 +360,30 @@ def test_training_callback_result_is_reused_when_it_matches(tmp_path, monkeypatc
     assert "training callback" in " ".join(res[0]["notes"]) and res[1]["successes"] == 1
 
 
+def test_a_moved_run_folder_still_reuses_its_callback_result(tmp_path, monkeypatch):
+    """results.jsonl names its evaluation folder by absolute path; a run folder moved (or renamed to a
+    new experiment name) still finds it under itself, and is not evaluated again."""
+    calls = _fake_runs(monkeypatch)
+    preset = tmp_path / "p.yaml"
+    preset.write_text("sim: pick_cube\ntrials: 4\n")
+    old = tmp_path / "old" / "seed0"
+    (old / "checkpoints").mkdir(parents=True)
+    (old / "checkpoints" / "last.ckpt").write_bytes(b"x")
+    (old / "metrics.json").write_text("{}")
+    out = old / "sim_eval" / "step_9"
+    out.mkdir(parents=True)
+    (out / "results.json").write_text(json.dumps({"sim": "pick_cube", "episodes": 4, "successes": 3, "seeds": [0, 1, 2, 3]}))
+    (old / "sim_eval" / "results.jsonl").write_text(json.dumps({"step": 9, "status": "ok", "out": str(out)}) + "\n")
+    runs = tmp_path / "runs"
+    (runs / "pooling" / "ablation_pooling_hard").mkdir(parents=True)
+    old.rename(runs / "pooling" / "ablation_pooling_hard" / "seed0")
+    assert A.main(["table=pooling", f"preset={preset}", "seeds=[0]", "rows=[hard]", f"runs_dir={runs}",
+                   "launch=never", "evaluate=never"]) == 0
+    assert calls == []
+    res = json.loads((runs / "pooling" / "results.json").read_text())["rows"]["ablation_pooling_hard"][0]
+    assert res["successes"] == 3 and res["episodes"] == 4
+
+
 # ============================================================================ ablate end to end
 @pytest.fixture(scope="module")
 def fast_table(tmp_path_factory):

@@ -385,7 +385,10 @@ def callback_result(job: Job, sim: str, trials: int) -> tuple[int, int, str] | N
     if not ok:
         return None
     last = max(ok, key=lambda e: e.get("step", -1))
-    res_path = Path(str(last.get("out", ""))) / "results.json"
+    out = Path(str(last.get("out", "")))
+    res_path = out / "results.json"
+    if not res_path.is_file() and "sim_eval" in out.parts:  # the run folder moved: the same place under it
+        res_path = job.run_dir.joinpath(*out.parts[out.parts.index("sim_eval"):]) / "results.json"
     got = _sim_from_result(_read_json(res_path), sim, trials)
     return (got[0], got[1], str(res_path)) if got else None
 
