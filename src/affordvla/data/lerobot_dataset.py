@@ -169,7 +169,7 @@ def validate_source(
     mroot = mask_root_of(source)
     sizes = {v: reader.frame_hw(cam) for v, cam in cameras.items()}
     seen: set[str] = set()
-    annotated = _annotation_meta(mroot, reader.root)
+    annotated = _annotation_meta(reader.root)
     for key, cols in _mask_columns(reader, modality, views, mask_keys).items():
         for view, col in zip(views, cols):
             if col in seen:
@@ -191,7 +191,7 @@ def validate_source(
                     rep.problems.append(Problem(problem, file=str(path), episode=int(ep_of_row[row]), frame=int(frame_of_row[row]),
                                                 fix="re-run python -m affordvla.annotate (it redoes missing or bad masks)"))
                     rep.bad_rows.add(row)
-            said = (annotated.get("empty_masks") or {}).get(view) if col.startswith(f"{modality.masks.get(key, '')}.") else None
+            said = (annotated.get("empty_masks") or {}).get(view)
             if deep and said is not None and empty > int(said):
                 rep.problems.append(Problem(
                     f"{col}: {empty} masks read as empty, but the annotation (meta/affordance.json) recorded {said}; "
@@ -205,16 +205,14 @@ def validate_source(
     return rep
 
 
-def _annotation_meta(mask_root: Path, root: Path) -> dict:
+def _annotation_meta(root: Path) -> dict:
+    """``meta/affordance.json`` (written by annotate and record beside the dataset's own meta), or {}."""
     import json
 
-    for path in (root / "meta" / "affordance.json", mask_root.parent / "meta" / "affordance.json"):
-        if path.is_file():
-            try:
-                return json.loads(path.read_text())
-            except (OSError, ValueError):
-                return {}
-    return {}
+    try:
+        return json.loads((root / "meta" / "affordance.json").read_text())
+    except (OSError, ValueError):
+        return {}
 
 
 def decode_every_frame(reader: LeRobotReader, key: str, rep: ValidationReport) -> None:

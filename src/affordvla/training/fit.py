@@ -69,7 +69,7 @@ def run(cfg: DictConfig, run_dir: Path | None = None) -> dict:
     if cfg.dry_run:
         return dry_run(cfg, run_dir)
     ckpt_path, run_dir = _resume_target(cfg, run_dir)
-    if ckpt_path is not None and int(os.environ.get("LOCAL_RANK", os.environ.get("RANK", "0")) or 0) == 0:
+    if ckpt_path is not None and _rank_zero():
         from affordvla.training.resume import remove_stale_checkpoint_temps
 
         remove_stale_checkpoint_temps(run_dir / "checkpoints")
@@ -231,6 +231,11 @@ def dry_run(cfg: DictConfig, run_dir: Path) -> dict:
                     "optimizer state (activations extra)" if "memory_estimate_gib_per_device" in report else ""))
     print("\n".join(lines), flush=True)
     return {"run_dir": str(run_dir), "dry_run": report, "checkpoint": None, "metrics": {}}
+
+
+def _rank_zero() -> bool:
+    """This process is (local) rank 0 of a launched job, or the only one."""
+    return int(os.environ.get("LOCAL_RANK", os.environ.get("RANK", "0")) or 0) == 0
 
 
 def _resume_target(cfg: DictConfig, run_dir: Path) -> tuple[Path | None, Path]:
@@ -440,7 +445,7 @@ def _hydra_main() -> None:
         if result.get("dry_run") is not None:
             print(f"[affordvla] dry run written to {result['run_dir']}/dry_run.json")
             return
-        if int(os.environ.get("LOCAL_RANK", os.environ.get("RANK", "0")) or 0) == 0:
+        if _rank_zero():
             print(f"[affordvla] finished: {result['run_dir']}  checkpoint: {result['checkpoint']}")
         if result.get("report"):
             print(f"[affordvla] report: {result['report']}")

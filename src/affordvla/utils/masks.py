@@ -19,15 +19,21 @@ import numpy as np
 from PIL import Image
 
 
+def _values(img: Image.Image) -> np.ndarray:
+    """``[H, W]`` values of a non-palette, non-bool mask: colour -> its brightest channel, alpha ignored."""
+    arr = np.asarray(img)
+    if arr.ndim == 3:
+        arr = arr[..., : min(arr.shape[-1], 3) if img.mode not in ("LA", "La") else 1].max(axis=-1)
+    return arr
+
+
 def mask_from_image(img: Image.Image) -> np.ndarray:
     """Bool ``[H, W]`` foreground of an opened mask image (the module's rule)."""
     if img.mode == "1":
         return np.asarray(img, dtype=bool)
     if img.mode == "P":
         return np.asarray(img) != 0
-    arr = np.asarray(img)
-    if arr.ndim == 3:
-        arr = arr[..., : min(arr.shape[-1], 3) if img.mode not in ("LA", "La") else 1].max(axis=-1)
+    arr = _values(img)
     if arr.dtype.kind == "f":
         return arr >= 0.5 if float(np.nanmax(arr, initial=0.0)) <= 1.0 else arr > 127
     return arr > 0 if int(arr.max(initial=0)) <= 1 else arr > 127
@@ -38,10 +44,7 @@ def faint_pixels(img: Image.Image) -> int:
     0/100): a mask that reads empty while its file holds marks is worth a warning."""
     if img.mode in ("1", "P"):
         return 0
-    arr = np.asarray(img)
-    if arr.ndim == 3:
-        arr = arr[..., : min(arr.shape[-1], 3) if img.mode not in ("LA", "La") else 1].max(axis=-1)
-    return int(np.count_nonzero(arr)) - int(np.count_nonzero(mask_from_image(img)))
+    return int(np.count_nonzero(_values(img))) - int(np.count_nonzero(mask_from_image(img)))
 
 
 def read_mask(path: str | Path, hw: tuple[int, int] | None = None) -> np.ndarray:
