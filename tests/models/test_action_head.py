@@ -134,17 +134,23 @@ def test_sample_calls_velocity_n_times(monkeypatch):
     torch.manual_seed(0)
     head = make_head(num_inference_steps=4)
     cond, cond_mask, state, _ = make_batch()
-    calls = []
-    original = head.velocity
+    calls, projections = [], []
+    original, condition = head._velocity, head.condition
 
     def counting(noisy_actions, t, *args, **kwargs):
         calls.append(t.clone())
         return original(noisy_actions, t, *args, **kwargs)
 
-    monkeypatch.setattr(head, "velocity", counting)
+    def counting_condition(*args):
+        projections.append(1)
+        return condition(*args)
+
+    monkeypatch.setattr(head, "_velocity", counting)
+    monkeypatch.setattr(head, "condition", counting_condition)
     out = head.sample(cond, cond_mask, state, generator=gen())
     assert out.shape == (B, H, D)
     assert len(calls) == 4
+    assert len(projections) == 1, "the condition's projection is computed once per chunk, not once per step"
     assert torch.allclose(torch.stack(calls)[:, 0], torch.tensor([0.0, 0.25, 0.5, 0.75]))
 
     calls.clear()
@@ -359,3 +365,51 @@ def test_old_checkpoint_configs_rebuild_the_adaln_zero_block():
 
     assert stored_config({"action_head": {"hidden_dim": 64}}).action_head.block == "adaln_zero"
     assert stored_config({"action_head": {"block": "groot"}}).action_head.block == "groot"
+
+
+def test_sample_caches_the_condition_and_cross_kv_bit_for_bit():
+    """The Euler loop projects Z_t and computes every cross-attention K/V once; the result is
+    exactly the uncached loop's (fp32: the same operations on the same values)."""
+    torch.manual_seed(0)
+    head = make_head(num_layers=4)
+    perturb(head)
+    head.eval()
+    cond, cond_mask, state, _ = make_batch()
+    out = head.sample(cond, cond_mask, state, num_steps=4, generator=gen(5))
+    x = torch.randn(B, H, D, generator=gen(5))
+    with torch.no_grad():
+        for i in range(4):
+            x = x + 0.25 * head.velocity(x, torch.full((B,), i / 4), cond, cond_mask, state)
+    assert torch.equal(out, x)
+    # noise given explicitly is x_0 itself
+    assert torch.equal(head.sample(cond, cond_mask, state, num_steps=4, noise=torch.randn(B, H, D, generator=gen(5))), out)
+    kv = head.cross_kv(head.condition(cond, cond_mask))
+    assert [k is not None for k in kv] == [True, False, True, False]
+
+
+def test_bf16_weights_train_and_sample_with_fp32_islands():
+    """Under DeepSpeed bf16 / bf16-true every weight is bf16 while targets, state and time stay fp32:
+    the head meets its weights in their dtype, the loss and the integrated chunk are fp32."""
+    torch.manual_seed(0)
+    head = make_head()
+    perturb(head)
+    ref = make_head()
+    ref.load_state_dict(head.state_dict())
+    head = head.to(torch.bfloat16)
+    cond, cond_mask, state, actions = make_batch()
+    loss = head(cond, cond_mask, state, actions, generator=gen(1))  # fp32 inputs, bf16 weights
+    assert loss.dtype == torch.float32 and torch.isfinite(loss)
+    loss.backward()
+    assert all(p.grad is not None and p.grad.dtype == torch.bfloat16 for p in head.parameters() if p.requires_grad)
+    head.eval()
+    out = head.sample(cond.bfloat16(), cond_mask, state, generator=gen(2))
+    assert out.dtype == torch.float32
+    ref_out = ref.eval().sample(cond, cond_mask, state, generator=gen(2))
+    err = (out - ref_out).abs().max().item()
+    assert err < 0.1 * ref_out.abs().max().item(), err  # bf16 agrees with fp32 to bf16's precision
+    assert err > 0  # and really ran in bf16
+    # the time sinusoids are an fp32 island: buckets 999 and 998 stay distinct embeddings
+    from affordvla.models.action_head import sinusoidal_embedding
+
+    emb = sinusoidal_embedding(torch.tensor([998.0, 999.0]), 32)
+    assert emb.dtype == torch.float32 and not torch.equal(emb[0], emb[1])

@@ -121,7 +121,7 @@ def test_one_process_zero2_with_gradient_accumulation_from_the_trainer(tmp_path)
 
 @pytest.mark.parametrize("overrides, needle", [
     (("trainer.strategy=deepspeed_stage_2",), "use trainer.strategy=deepspeed"),
-    (("trainer=deepspeed_zero2_cpu", "trainer.precision=bf16-mixed"), "DeepSpeed's CPU path trains in 32-true"),
+    (("trainer=deepspeed_zero2_cpu", "trainer.precision=16-mixed"), "DeepSpeed's CPU path has no fp16"),
     (("trainer=deepspeed_zero2_cpu", "trainer.deepspeed.stage=3"), "trainer.deepspeed.stage=3 is not a valid choice"),
 ])
 def test_bad_deepspeed_settings_fail_before_training(compose, overrides, needle):
@@ -172,3 +172,19 @@ def test_slurm_environment_is_lightnings_own(compose, tmp_path, monkeypatch):
 def test_the_slurm_test_leaves_no_master_address_behind():
     """Runs after the SLURM test (file order): the fake node name must not reach later subprocesses."""
     assert os.environ.get("MASTER_ADDR") != "node7"
+
+
+def test_zero2_bf16_trains_on_cpu_with_fp32_stats_and_batch(tmp_path):
+    """DeepSpeed's bf16 mode (bf16 parameters and buffers, no autocast) on a CPU process: the path a
+    GPU run takes. It used to stop at the first step with `mat1 and mat2 must have the same dtype`."""
+    _fit(tmp_path, "trainer.devices=1", "trainer.precision=bf16-mixed", "trainer.max_steps=3",
+         "callbacks.checkpoint_every_n_steps=3")
+    states = torch.load(tmp_path / "checkpoints" / "last.ckpt" / "checkpoint" / "mp_rank_00_model_states.pt",
+                        weights_only=False)
+    assert states["ds_config"]["bf16"]["enabled"] is True
+    module = states["module"]
+    assert module["policy.action_head.cond_proj.weight"].dtype == torch.bfloat16  # DeepSpeed cast the model
+    assert module["policy.normalizer.state.min"].dtype == torch.float32  # the stats did not follow
+    assert all(v == v for v in _losses(tmp_path).values())  # finite, logged
+    policy, _ = load_policy(tmp_path / "checkpoints" / "last.ckpt")
+    assert all(torch.isfinite(p).all() for p in policy.parameters())

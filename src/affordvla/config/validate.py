@@ -57,9 +57,10 @@ def validate(cfg: DictConfig, check_data_paths: bool = True) -> TrainingSchedule
                               "(or trainer=deepspeed_zero2)")
         _choice("trainer.deepspeed.stage", t.deepspeed.stage, (1, 2))
         if t.precision not in ("32-true", "32", "bf16-mixed", "16-mixed"):
-            raise ConfigError(f"trainer.precision={t.precision!r} with DeepSpeed: use bf16-mixed (GPU) or 32-true (CPU)")
-        if t.accelerator == "cpu" and t.precision != "32-true":
-            raise ConfigError(f"trainer.precision={t.precision!r} on CPU: DeepSpeed's CPU path trains in 32-true")
+            raise ConfigError(f"trainer.precision={t.precision!r} with DeepSpeed: use bf16-mixed or 32-true")
+        if t.accelerator == "cpu" and t.precision == "16-mixed":
+            raise ConfigError("trainer.precision='16-mixed' on CPU: DeepSpeed's CPU path has no fp16; use bf16-mixed "
+                              "(bf16 weights, as on a GPU; ~2.5x slower than 32-true here) or 32-true")
     if t.accumulate_grad_batches < 1:
         raise ConfigError(f"trainer.accumulate_grad_batches={t.accumulate_grad_batches} must be >= 1")
     if cfg.pooling.name == "soft":

@@ -14,13 +14,16 @@ import numpy as np
 import torch
 from torch import nn
 
+from affordvla.utils.dtypes import Fp32Buffers
+
 MODES = ("min_max", "mean_std", "identity")
 _EPS = 1e-6
 
 
-class KeyNormalizer(nn.Module):
+class KeyNormalizer(Fp32Buffers):
     """Normalises one key of width D. ``min_max`` maps [min, max] to [-1, 1]; ``mean_std``
-    standardises; dims in ``identity_dims`` (and every dim under ``identity``) stay raw."""
+    standardises; dims in ``identity_dims`` (and every dim under ``identity``) stay raw. The stats
+    stay fp32 when the model is cast to bf16, and both directions compute and return fp32."""
 
     def __init__(self, key: str, mode: str, stats: Mapping[str, Sequence[float]], identity_dims: Sequence[int] = ()) -> None:
         super().__init__()
@@ -72,12 +75,12 @@ class KeyNormalizer(nn.Module):
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
         self._check(x)
         scale, shift = self._scale_shift()
-        return x * scale.to(x.dtype) + shift.to(x.dtype)
+        return x.float() * scale + shift
 
     def unnormalize(self, x: torch.Tensor) -> torch.Tensor:
         self._check(x)
         scale, shift = self._scale_shift()
-        return (x - shift.to(x.dtype)) / scale.to(x.dtype)
+        return (x.float() - shift) / scale
 
     def describe(self) -> dict:
         """JSON-able stats and mode (written into checkpoints and run folders)."""

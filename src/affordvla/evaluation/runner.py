@@ -99,6 +99,11 @@ class EvalConfig(EvalEpisodes):
     videos: int = cli.option(2, "rollout videos of the first N episodes")
     overlay_frames: int = cli.option(6, "frames per overlay image (what the policy saw, with its predicted mask)")
     device: str = cli.option("cpu", "torch device of the policy server")
+    dtype: str = cli.option("auto", "the policy server's parameter dtype: auto (bfloat16 on CUDA, float32 on CPU), "
+                                    "float32, bfloat16", choices=("auto", "float32", "bfloat16"))
+    max_batch: Optional[int] = cli.option(None, "the server batches the workers' queries up to this many per forward "
+                                                "pass (null: workers; 1: serialised)")
+    batch_window_ms: float = cli.option(2.0, "how long the server waits for more queries to batch with the first")
     num_steps: Optional[int] = cli.option(None, "flow-matching integration steps (null: the checkpoint's)")
     episode_timeout_s: float = cli.option(300.0, "a worker that finishes no episode for this long is restarted")
     max_restarts: int = cli.option(2, "restarts per worker before its episodes count as lost")
@@ -127,6 +132,10 @@ def validate(cfg, policy_cfg=None) -> None:
         raise ConfigError(f"trials={cfg.trials}: need at least 1 episode")
     if cfg.workers < 1:
         raise ConfigError(f"workers={cfg.workers}: need at least 1 worker")
+    if cfg.max_batch is not None and cfg.max_batch < 1:
+        raise ConfigError(f"max_batch={cfg.max_batch}: need at least 1 (1: serialised inference)")
+    if not 0 <= cfg.batch_window_ms <= 1000:
+        raise ConfigError(f"batch_window_ms={cfg.batch_window_ms}: must be in [0, 1000]")
     if cfg.venv not in SIM_VENVS:
         raise ConfigError(f"venv={cfg.venv!r}; known sim venvs: {', '.join(SIM_VENVS)}")
     if cfg.max_steps is not None and cfg.max_steps < 1:
@@ -217,7 +226,9 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
         episodes = episodes[shard[0]::shard[1]]
         if not episodes:
             raise ConfigError(f"shard={cfg.shard}: the plan has {len(all_episodes)} episodes, none for this shard")
-    server = server_from_checkpoint(ckpt_path, device=cfg.device, num_steps=cfg.num_steps, seed=int(cfg.seed))
+    server = server_from_checkpoint(ckpt_path, device=cfg.device, num_steps=cfg.num_steps, seed=int(cfg.seed),
+                                    dtype=cfg.dtype, max_batch=cfg.max_batch or cfg.workers,
+                                    batch_window_ms=cfg.batch_window_ms)
     t_policy = time.perf_counter()
     server.start()
     bar = None

@@ -27,7 +27,9 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
     try:
-        ckpt = torch.load(str(path), map_location="cpu", weights_only=True)
+        # memory-mapped: reading the config and step of an 18 GB checkpoint touches only its
+        # metadata, and loading weights copies each tensor from the page cache once
+        ckpt = torch.load(str(path), map_location="cpu", weights_only=True, mmap=True)
     except Exception as exc:  # noqa: BLE001 - zip, pickle and EOF errors of a damaged or foreign file
         size = path.stat().st_size
         raise CheckpointError(f"cannot read checkpoint {path} ({size} bytes; {type(exc).__name__}: "
@@ -76,7 +78,21 @@ SAFETENSORS_FILE = "model.safetensors"
 META_FILE = "affordvla.json"
 
 
-def _policy_from(meta: dict[str, Any], state: dict[str, torch.Tensor], where: str, device):
+#: inference dtypes of ``load_policy(dtype=...)`` / ``serve dtype=``: auto is bf16 on CUDA, else fp32
+INFERENCE_DTYPES = {"auto": None, "float32": torch.float32, "bfloat16": torch.bfloat16}
+
+
+def inference_dtype(name: str, device) -> torch.dtype:
+    """The parameter dtype a policy is served in; ``auto``: bf16 on CUDA (the heads' fp32 islands and
+    the fp32 normalisation stay fp32), fp32 elsewhere (bf16 matmuls are slower than fp32 on most CPUs)."""
+    if name not in INFERENCE_DTYPES:
+        raise ValueError(f"dtype={name!r}; valid: {', '.join(INFERENCE_DTYPES)}")
+    if name == "auto":
+        return torch.bfloat16 if torch.device(device).type == "cuda" else torch.float32
+    return INFERENCE_DTYPES[name]
+
+
+def _policy_from(meta: dict[str, Any], state: dict[str, torch.Tensor], where: str, device, dtype: str = "float32"):
     from affordvla.models.build import build_policy
     from affordvla.models.tokenizer import tokenizer_fingerprint
 
@@ -105,12 +121,22 @@ def _policy_from(meta: dict[str, Any], state: dict[str, torch.Tensor], where: st
     if bad:
         raise CheckpointError(f"{where}: {len(bad)} weight tensor(s) hold NaN/inf (e.g. {bad[:3]}): the run diverged "
                               "before this checkpoint; use an earlier one")
-    return policy.to(device).eval(), cfg
+    if torch.device(device).type == "cuda":  # fp32 matmuls that remain (the fp32 islands) on tensor cores
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+    return policy.to(device=device, dtype=inference_dtype(dtype, device)).eval(), cfg
 
 
-def load_policy(path: str | Path, device: str | torch.device = "cpu"):
+def load_policy(path: str | Path, device: str | torch.device = "cpu", dtype: str = "float32"):
     """(policy in eval mode, config) from a checkpoint written by ``affordvla.fit`` (a Lightning
-    file, a DeepSpeed folder) or a folder exported by :func:`export_policy` (safetensors)."""
+    file, a DeepSpeed folder) or a folder exported by :func:`export_policy` (safetensors).
+    ``dtype``: the parameters' dtype (``float32``, ``bfloat16``, or ``auto``: bf16 on CUDA)."""
+    policy, cfg, _ = load_policy_and_step(path, device, dtype)
+    return policy, cfg
+
+
+def load_policy_and_step(path: str | Path, device: str | torch.device = "cpu", dtype: str = "float32"):
+    """(policy, config, global step) from one read of the checkpoint (a server needs all three)."""
     path = Path(path)
     if path.is_dir() and (path / SAFETENSORS_FILE).is_file():
         from safetensors.torch import load_file
@@ -122,10 +148,10 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu"):
         state = load_file(str(path / SAFETENSORS_FILE))
         for alias, original in (meta.get("tied") or {}).items():  # tensors stored once, shared in the model
             state[alias] = state[original]
-        return _policy_from(meta, state, str(path), device)
+        return (*_policy_from(meta, state, str(path), device, dtype), int(meta.get("global_step", 0)))
     ckpt = read_checkpoint(path)
     state = {k[len("policy."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("policy.")}
-    return _policy_from(ckpt[CHECKPOINT_KEY], state, str(path), device)
+    return (*_policy_from(ckpt[CHECKPOINT_KEY], state, str(path), device, dtype), int(ckpt.get("global_step", 0)))
 
 
 def checkpoint_summary(path: str | Path) -> tuple[DictConfig, int]:
@@ -203,16 +229,22 @@ def consolidate(checkpoint_dir: str | Path, out: str | Path) -> Path:
     if not is_deepspeed_checkpoint(checkpoint_dir):
         raise FileNotFoundError(f"{checkpoint_dir} is not a DeepSpeed checkpoint folder (no checkpoint/mp_rank_*_model_states.pt)")
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
-    convert_zero_checkpoint_to_fp32_state_dict(str(checkpoint_dir), str(tmp))
-    # the converter keeps DeepSpeed's own bookkeeping (a pickled engine config); drop it so the
-    # file loads with weights_only, and drop the sharded optimizer references
-    ckpt = torch.load(str(tmp), map_location="cpu", weights_only=False)
-    keep = {k: v for k, v in ckpt.items() if k not in ("ds_config", "ds_version", "optimizer_states", "lr_schedulers",
-                                                       "buffer_names", "param_shapes", "frozen_param_shapes",
-                                                       "shared_params", "frozen_param_fragments")}
-    keep["consolidated_from"] = str(checkpoint_dir)
-    torch.save(keep, str(tmp))
-    os.replace(tmp, out)
+    # a temporary name of its own: several processes (evaluation array tasks, servers) may
+    # consolidate one folder at once; each writes its own file and the last rename wins
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.{os.urandom(4).hex()}.tmp")
+    try:
+        convert_zero_checkpoint_to_fp32_state_dict(str(checkpoint_dir), str(tmp))
+        # the converter keeps DeepSpeed's own bookkeeping (a pickled engine config); drop it so the
+        # file loads with weights_only, and drop the sharded optimizer references
+        ckpt = torch.load(str(tmp), map_location="cpu", weights_only=False)
+        keep = {k: v for k, v in ckpt.items() if k not in ("ds_config", "ds_version", "optimizer_states", "lr_schedulers",
+                                                           "buffer_names", "param_shapes", "frozen_param_shapes",
+                                                           "shared_params", "frozen_param_fragments")}
+        keep["consolidated_from"] = str(checkpoint_dir)
+        torch.save(keep, str(tmp))
+        os.replace(tmp, out)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     log.info("consolidated %s -> %s", checkpoint_dir, out)
     return out

@@ -16,10 +16,11 @@ import ipaddress
 import json
 import logging
 import os
+import queue
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
@@ -48,6 +49,12 @@ class ServeConfig:
                                                  "AFFORDVLA_SERVE_TOKEN); null and no env: no token")
     port: int = cli.option(8000, "TCP port (0: any free port)")
     device: str = cli.option("cpu", "torch device of the policy (cpu, cuda, cuda:1)")
+    dtype: str = cli.option("auto", "parameter dtype: auto (bfloat16 on CUDA, float32 on CPU), float32, bfloat16",
+                            choices=("auto", "float32", "bfloat16"))
+    max_batch: int = cli.option(8, "requests from different clients run as one forward pass, up to this many (1: serialised)")
+    batch_window_ms: float = cli.option(2.0, "after the first queued request, wait up to this long for more to batch with it")
+    batch_invariant: Optional[bool] = cli.option(None, "replies bit for bit a lone request's: batch only equal-length "
+                                                       "instructions, heads per request (null: true on CPU, false on CUDA)")
     num_steps: Optional[int] = cli.option(None, "flow-matching integration steps (null: the checkpoint's action_head.num_inference_steps)")
     max_request_mb: float = cli.option(16.0, "requests above this size get a too_large error reply")
     seed: int = cli.option(0, "seed of the flow-matching noise generator")
@@ -60,12 +67,39 @@ class RequestError(ValueError):
         self.code = code
 
 
+@dataclass
+class _Queued:
+    """One validated infer request waiting for the batcher."""
+
+    obs: dict[str, Any]
+    generator: Optional[torch.Generator]  # None: the server's shared generator
+    enqueued: float = field(default_factory=time.perf_counter)
+    done: threading.Event = field(default_factory=threading.Event)
+    out: Optional[dict[str, Any]] = None
+    error: Optional[BaseException] = None
+    timing: dict[str, Any] = field(default_factory=dict)
+
+
 class PolicyServer:
-    """Serves one policy to any number of clients (inference is serialised by a lock)."""
+    """Serves one policy to any number of clients. Each connection has its own thread, which reads
+    and validates its requests; validated requests go to one batcher thread, which runs the requests
+    that arrived within ``batch_window_ms`` of each other (up to ``max_batch``, same image size) as
+    one forward pass. A request's reply is what it alone would get: its x_0 is drawn from its own
+    generator (``noise_seed``) or, in arrival order, from the server's. With ``batch_invariant``
+    (the default on CPU) a batch holds instructions of one token length only and the heads run
+    request by request after the batched backbone (``predict_action(heads_per_sample=True)``), so
+    batched and serialised replies agree bit for bit; on CUDA everything runs batched (cuBLAS
+    picks kernels by shape anyway) and replies agree to float rounding. A slow or malformed client holds up only its own thread."""
 
     def __init__(self, policy, cfg, checkpoint: str | Path = "", host: str = "127.0.0.1", port: int = 0,
                  num_steps: int | None = None, max_request_bytes: int = 16 * 1024 * 1024, seed: int = 0,
-                 global_step: int | None = None, log_every: int = 100, token: str | None = None):
+                 global_step: int | None = None, log_every: int = 100, token: str | None = None,
+                 max_batch: int = 8, batch_window_ms: float = 2.0, batch_invariant: Optional[bool] = None):
+        if int(max_batch) < 1:
+            raise ConfigError(f"max_batch={max_batch}: must be >= 1 (1 serialises inference)")
+        if not 0 <= float(batch_window_ms) <= 1000:
+            raise ConfigError(f"batch_window_ms={batch_window_ms}: must be in [0, 1000]")
+        self.max_batch, self.batch_window_s = int(max_batch), float(batch_window_ms) / 1e3
         self.policy = policy
         self.token = token or None
         self.cfg = cfg
@@ -78,9 +112,12 @@ class PolicyServer:
         self.device = next(policy.parameters()).device
         self.dtype = next(policy.parameters()).dtype
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
-        self.lock = threading.Lock()
+        self.batch_invariant = self.device.type == "cpu" if batch_invariant is None else bool(batch_invariant)
+        self._queue: queue.Queue[_Queued | None] = queue.Queue()
+        self._batcher: threading.Thread | None = None
         self.log_every = log_every
-        self.stats = {"requests": 0, "errors": 0, "infer_ms_total": 0.0, "clients": 0}
+        self.stats = {"requests": 0, "errors": 0, "infer_ms_total": 0.0, "clients": 0, "batches": 0}
+        self._stats_lock = threading.Lock()
         self.metadata = {
             "type": "metadata", "protocol": PROTOCOL_VERSION, "server": "affordvla.serve",
             "checkpoint": str(checkpoint), "global_step": global_step, "views": self.views,
@@ -89,6 +126,7 @@ class PolicyServer:
             "affordance": cfg.affordance.source != "none",
             "affordance_source": cfg.affordance.source, "pooling": cfg.pooling.name,
             "max_request_bytes": self.max_request_bytes, "experiment": cfg.get("name"),
+            "max_batch": self.max_batch, "batch_window_ms": float(batch_window_ms), "dtype": str(self.dtype).replace("torch.", ""),
             "observation": {"images": {v: "uint8[H, W, 3]" for v in self.views},
                             "state": f"float32[{self.state_dim}]", "instruction": "str"},
         }
@@ -144,42 +182,126 @@ class PolicyServer:
         return {"images": torch.from_numpy(np.stack(arrays)).permute(0, 3, 1, 2).contiguous(),
                 "state": model_state.float(), "instruction": instr}
 
+    def _batch_key(self, item: _Queued) -> tuple:
+        """Requests batch together when their keys are equal: the same image size and, for bit-exact
+        batching, the same sequence length (a padded row goes through other attention kernels than
+        an unpadded one, and its hidden states differ from the lone request's in the last bits)."""
+        obs = item.obs
+        if "length" not in obs:
+            obs["length"] = self.policy.backbone.row_length(obs["instruction"]) if self.batch_invariant else None
+        return (tuple(obs["images"].shape), obs["length"])
+
     def infer(self, msg: dict) -> dict[str, Any]:
         obs = self._observation(msg)
         noise_seed = msg.get("noise_seed")
         if noise_seed is not None and (isinstance(noise_seed, bool) or not isinstance(noise_seed, int) or noise_seed < 0):
             raise RequestError(f"noise_seed must be a non-negative integer, got {noise_seed!r}")
-        with self.lock:
-            t0 = time.perf_counter()
-            gen = self.generator if noise_seed is None else torch.Generator(device=self.device).manual_seed(noise_seed)
-            with torch.inference_mode():
-                out = self.policy.predict_action(obs, num_steps=self.num_steps, generator=gen)
-            infer_ms = (time.perf_counter() - t0) * 1e3
-        actions = out["actions"][0].float().cpu().numpy().astype(np.float32)
+        gen = None if noise_seed is None else torch.Generator(device=self.device).manual_seed(noise_seed)
+        item = _Queued(obs, gen)
+        if self._batcher is None:  # not started (in-process use): this thread is the batcher
+            self._run_batch([item])
+        else:
+            self._queue.put(item)
+            item.done.wait()
+        if item.error is not None:
+            raise item.error
+        out = item.out
+        actions = out["actions"].float().cpu().numpy().astype(np.float32)
         if not np.isfinite(actions).all():  # never an action reply with NaN/inf in it
             s = obs["state"]
             raise RequestError(f"the policy produced a non-finite action chunk ({int((~np.isfinite(actions)).sum())} of "
                                f"{actions.size} values) for this observation (state range [{float(s.min()):.3g}, "
                                f"{float(s.max()):.3g}]); check the state's units against the training data's",
                                code="non_finite_action")
-        reply: dict[str, Any] = {"type": "action", "id": msg.get("id"), "actions": actions,
-                                 "timing": {"infer_ms": infer_ms}}
+        reply: dict[str, Any] = {"type": "action", "id": msg.get("id"), "actions": actions, "timing": dict(item.timing)}
         if msg.get("return_affordance") and "affordance_logits" in out:
-            probs = torch.sigmoid(out["affordance_logits"][0]).cpu().numpy()
+            probs = torch.sigmoid(out["affordance_logits"]).cpu().numpy()
             sel = out.get("selection")
             aff = {}
             for i, v in enumerate(self.views):
                 entry = {"probs": probs[i].astype(np.float16)}
                 if sel is not None:
-                    w = sel[0, i].cpu().numpy()
+                    w = sel[i].cpu().numpy()
                     idx = np.flatnonzero(w > 0)
                     entry["selected"] = idx[np.argsort(-w[idx], kind="stable")][:256].astype(np.int32)
                 else:
                     entry["selected"] = np.zeros((0,), np.int32)
                 aff[v] = entry
             reply["affordance"] = aff
-        self.stats["infer_ms_total"] += infer_ms
         return reply
+
+    # ---- batching ---------------------------------------------------------------------------
+    def _batches(self) -> None:
+        """The batcher thread: a batch opens with the first queued request and closes after
+        ``batch_window_ms`` or at ``max_batch``; requests with another key (:meth:`_batch_key`) wait for the next."""
+        held: list[_Queued] = []
+        while True:
+            first = held.pop(0) if held else self._queue.get()
+            if first is None:
+                break
+            batch, deadline, stop = [first], time.perf_counter() + self.batch_window_s, False
+            key = self._batch_key(first)
+            for other in list(held):
+                if len(batch) < self.max_batch and self._batch_key(other) == key:
+                    held.remove(other)
+                    batch.append(other)
+            while len(batch) < self.max_batch:
+                wait = deadline - time.perf_counter()
+                try:
+                    item = self._queue.get(timeout=wait) if wait > 0 else self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if item is None:
+                    stop = True
+                    break
+                (batch if self._batch_key(item) == key else held).append(item)
+            self._run_batch(batch)
+            if stop:
+                break
+        for item in held:  # stopped with requests still queued
+            item.error = RequestError("the server is shutting down", code="internal")
+            item.done.set()
+
+    def _run_batch(self, batch: list[_Queued]) -> None:
+        start = time.perf_counter()
+        try:
+            try:
+                outs = self._forward(batch)
+            except Exception:  # noqa: BLE001 - a failing batch: each request alone, so one cannot sink the rest
+                if len(batch) == 1:
+                    raise
+                log.exception("a batch of %d failed; running its requests one by one", len(batch))
+                outs = []
+                for item in batch:
+                    try:
+                        outs.append(self._forward([item])[0])
+                    except Exception as exc:  # noqa: BLE001
+                        outs.append(exc)
+        except Exception as exc:  # noqa: BLE001
+            outs = [exc]
+        infer_ms = (time.perf_counter() - start) * 1e3
+        with self._stats_lock:
+            self.stats["batches"] += 1
+            self.stats["infer_ms_total"] += infer_ms
+        for item, out in zip(batch, outs):
+            item.timing = {"queue_ms": (start - item.enqueued) * 1e3, "infer_ms": infer_ms, "batch_size": len(batch)}
+            if isinstance(out, BaseException):
+                item.error = out
+            else:
+                item.out = out
+            item.done.set()
+
+    def _forward(self, batch: list[_Queued]) -> list[dict[str, torch.Tensor]]:
+        """One forward pass over ``batch``; per request its outputs (batch dim removed)."""
+        noise = torch.cat([torch.randn(1, self.chunk_size, self.action_dim, device=self.device, dtype=torch.float32,
+                                       generator=item.generator or self.generator) for item in batch])
+        obs = {"images": torch.stack([item.obs["images"] for item in batch]),
+               "state": torch.stack([item.obs["state"] for item in batch]),
+               "instruction": [item.obs["instruction"] for item in batch]}
+        with torch.inference_mode():
+            out = self.policy.predict_action(obs, num_steps=self.num_steps, noise=noise,
+                                             heads_per_sample=self.batch_invariant)
+        return [{k: v[i] for k, v in out.items()} for i in range(len(batch))]
 
     def handle(self, data: Any) -> dict[str, Any]:
         """One message in, one reply out; never raises."""
@@ -199,10 +321,12 @@ class PolicyServer:
                 raise RequestError(f"a request needs 'type': infer, metadata or ping (got {kind!r})")
             if kind == "infer":
                 reply = self.infer(msg)
-                self.stats["requests"] += 1
-                if self.log_every and self.stats["requests"] % self.log_every == 0:
-                    log.info("served %d requests, mean inference %.1f ms", self.stats["requests"],
-                             self.stats["infer_ms_total"] / self.stats["requests"])
+                with self._stats_lock:
+                    self.stats["requests"] += 1
+                    n = self.stats["requests"]
+                if self.log_every and n % self.log_every == 0:
+                    log.info("served %d requests in %d batches, mean %.1f ms per batch", n, self.stats["batches"],
+                             self.stats["infer_ms_total"] / max(self.stats["batches"], 1))
             elif kind == "metadata":
                 reply = dict(self.metadata)
             elif kind == "ping":
@@ -210,10 +334,12 @@ class PolicyServer:
             else:
                 raise RequestError(f"unknown message type {kind!r}; expected infer, metadata or ping")
         except (RequestError, ProtocolError) as exc:
-            self.stats["errors"] += 1
+            with self._stats_lock:
+                self.stats["errors"] += 1
             reply = {"type": "error", "id": msg_id, "code": getattr(exc, "code", "bad_request"), "error": str(exc)}
         except Exception as exc:  # a bug or a model failure: report it, keep serving
-            self.stats["errors"] += 1
+            with self._stats_lock:
+                self.stats["errors"] += 1
             log.exception("request failed")
             reply = {"type": "error", "id": msg_id, "code": "internal", "error": f"{type(exc).__name__}: {exc}"}
         reply.setdefault("timing", {})
@@ -254,6 +380,8 @@ class PolicyServer:
         self._server = serve(self._connection, self.host, self.port, process_request=self._health,
                              max_size=max(2 * self.max_request_bytes, 1 << 20), compression=None)
         self.port = self._server.socket.getsockname()[1]
+        self._batcher = threading.Thread(target=self._batches, name="policy-batcher", daemon=True)
+        self._batcher.start()
         self._thread = threading.Thread(target=self._server.serve_forever, name="policy-server", daemon=True)
         self._thread.start()
         return self
@@ -268,6 +396,10 @@ class PolicyServer:
             if self._thread is not None:
                 self._thread.join(timeout=10)
             self._server = None
+        if self._batcher is not None:
+            self._queue.put(None)
+            self._batcher.join(timeout=30)
+            self._batcher = None
 
     def __enter__(self) -> PolicyServer:
         return self.start() if self._server is None else self
@@ -278,13 +410,15 @@ class PolicyServer:
 
 def server_from_checkpoint(path: str | Path, host: str = "127.0.0.1", port: int = 0, device: str = "cpu",
                            num_steps: int | None = None, max_request_bytes: int = 16 * 1024 * 1024,
-                           seed: int = 0, token: str | None = None) -> PolicyServer:
-    from affordvla.inference.checkpoint import checkpoint_summary, load_policy
+                           seed: int = 0, token: str | None = None, dtype: str = "auto", max_batch: int = 8,
+                           batch_window_ms: float = 2.0, batch_invariant: bool | None = None) -> PolicyServer:
+    """A server for any checkpoint form ``load_policy`` reads (read once)."""
+    from affordvla.inference.checkpoint import load_policy_and_step
 
-    policy, cfg = load_policy(path, device=device)
-    step = checkpoint_summary(path)[1]
+    policy, cfg, step = load_policy_and_step(path, device=device, dtype=dtype)
     return PolicyServer(policy, cfg, checkpoint=str(path), host=host, port=port, num_steps=num_steps,
-                        max_request_bytes=max_request_bytes, seed=seed, global_step=step, token=token)
+                        max_request_bytes=max_request_bytes, seed=seed, global_step=step, token=token,
+                        max_batch=max_batch, batch_window_ms=batch_window_ms, batch_invariant=batch_invariant)
 
 
 def is_loopback(host: str) -> bool:
@@ -316,6 +450,10 @@ def _serve(cfg: ServeConfig) -> int:
         raise ConfigError(f"checkpoint={cfg.checkpoint!r} does not exist (a .ckpt written by affordvla.fit)")
     if cfg.max_request_mb <= 0:
         raise ConfigError(f"max_request_mb={cfg.max_request_mb}: must be > 0")
+    if cfg.max_batch < 1:
+        raise ConfigError(f"max_batch={cfg.max_batch}: must be >= 1 (1 serialises inference)")
+    if not 0 <= cfg.batch_window_ms <= 1000:
+        raise ConfigError(f"batch_window_ms={cfg.batch_window_ms}: must be in [0, 1000]")
     remote = not is_loopback(cfg.host)
     if remote and not cfg.allow_remote:
         raise ConfigError(f"host={cfg.host!r} is not a loopback address: other machines could send this policy "
@@ -325,7 +463,9 @@ def _serve(cfg: ServeConfig) -> int:
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     server = server_from_checkpoint(cfg.checkpoint, cfg.host, cfg.port, cfg.device, cfg.num_steps,
-                                    int(cfg.max_request_mb * 1024 * 1024), cfg.seed, token=token)
+                                    int(cfg.max_request_mb * 1024 * 1024), cfg.seed, token=token, dtype=cfg.dtype,
+                                    max_batch=cfg.max_batch, batch_window_ms=cfg.batch_window_ms,
+                                    batch_invariant=cfg.batch_invariant)
     server.log_every = cfg.log_every
     server.start()
     m = server.metadata

@@ -56,11 +56,18 @@ class _Attention(nn.Module):
         self.to_kv = nn.Linear(dim, 2 * dim)
         self.to_out = nn.Linear(dim, dim)
 
-    def forward(self, x: Tensor, context: Tensor, key_mask: Tensor | None = None) -> Tensor:
-        b, n, d = x.shape
-        m = context.shape[1]
-        q = self.to_q(x).view(b, n, self.num_heads, self.head_dim).transpose(1, 2)
+    def kv(self, context: Tensor) -> tuple[Tensor, Tensor]:
+        """K, V ``[B, heads, M, head_dim]`` of a context: a cross-attention block's are the same at
+        every Euler step of one chunk (the context does not depend on the flow time)."""
+        b, m, _ = context.shape
         k, v = self.to_kv(context).view(b, m, 2, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
+        return k, v
+
+    def forward(self, x: Tensor, context: Tensor, key_mask: Tensor | None = None,
+                kv: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        b, n, d = x.shape
+        q = self.to_q(x).view(b, n, self.num_heads, self.head_dim).transpose(1, 2)
+        k, v = self.kv(context) if kv is None else kv
         attn_mask = None if key_mask is None else key_mask[:, None, None, :]
         out = F.scaled_dot_product_attention(
             q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0
@@ -87,10 +94,10 @@ class _GrootBlock(nn.Module):
         self.norm2 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-5)
         self.mlp = _feed_forward(dim, dropout)
 
-    def forward(self, x: Tensor, temb: Tensor, context: Tensor, context_mask: Tensor) -> Tensor:
+    def forward(self, x: Tensor, temb: Tensor, context: Tensor, context_mask: Tensor, kv=None) -> Tensor:
         scale, shift = self.adaln(temb)[:, None, :].chunk(2, dim=-1)
         h = self.norm1(x) * (1.0 + scale) + shift
-        x = x + (self.attn(h, context, context_mask) if self.cross_attention else self.attn(h, h, None))
+        x = x + (self.attn(h, context, context_mask, kv) if self.cross_attention else self.attn(h, h, None))
         return x + self.mlp(self.norm2(x))
 
 
@@ -110,11 +117,11 @@ class _DiTBlock(nn.Module):
         nn.init.zeros_(self.adaln[1].weight)
         nn.init.zeros_(self.adaln[1].bias)
 
-    def forward(self, x: Tensor, temb: Tensor, context: Tensor, context_mask: Tensor) -> Tensor:
+    def forward(self, x: Tensor, temb: Tensor, context: Tensor, context_mask: Tensor, kv=None) -> Tensor:
         shift1, scale1, gate1, shift2, scale2, gate2 = self.adaln(temb)[:, None, :].chunk(6, dim=-1)
         h = self.norm1(x) * (1.0 + scale1) + shift1
         if self.cross_attention:
-            h = self.attn(h, context, context_mask)
+            h = self.attn(h, context, context_mask, kv)
         else:
             h = self.attn(h, h, None)
         x = x + gate1 * h
@@ -252,7 +259,9 @@ class FlowMatchingActionHead(nn.Module):
             raise ValueError(f"cond_mask must have shape [B, L]=[{b}, {length}], got {_shape(cond_mask)}")
         if cond_mask.dtype != torch.bool:
             raise ValueError(f"cond_mask must be a bool tensor (True = valid), got dtype {cond_mask.dtype}")
-        if not bool(cond_mask.any(dim=1).all()):
+        # a value check reads the mask back to the host: on an accelerator that is a sync in every
+        # step, and the policy's masks always hold the instruction's tokens, so only CPU checks it
+        if cond_mask.device.type == "cpu" and not bool(cond_mask.any(dim=1).all()):
             bad = (~cond_mask.any(dim=1)).nonzero().flatten().tolist()
             raise ValueError(f"cond_mask has rows with no valid condition token (batch indices {bad})")
         if not isinstance(state, Tensor) or tuple(state.shape) != (b, self.state_dim):
@@ -304,30 +313,48 @@ class FlowMatchingActionHead(nn.Module):
         b = self._check_cond(cond, cond_mask, state)
         self._check_chunk("noisy_actions", noisy_actions, b)
         if not isinstance(t, Tensor):
-            t = torch.as_tensor(t, dtype=noisy_actions.dtype, device=noisy_actions.device)
+            t = torch.as_tensor(t, dtype=torch.float32, device=noisy_actions.device)
         if t.dim() == 0:
             t = t.expand(b)
         if tuple(t.shape) != (b,):
             raise ValueError(f"t must have shape [B]=[{b}] (or be a scalar), got {_shape(t)}")
-        t = t.to(device=noisy_actions.device, dtype=noisy_actions.dtype)
+        t = t.to(device=noisy_actions.device, dtype=torch.float32)
+        context = self.condition(cond, cond_mask)
+        return self._velocity(noisy_actions, t, context, cond_mask, state)
 
+    @property
+    def weight_dtype(self) -> torch.dtype:
+        """The dtype the head computes in: its weights' (bf16 under DeepSpeed bf16 or bf16-true)."""
+        return self.cond_proj.weight.dtype
+
+    def condition(self, cond: Tensor, cond_mask: Tensor) -> Tensor:
+        """The projected condition ``LN(Z_t) W_c`` ``[B, L, hidden]`` the cross-attention blocks read;
+        it does not depend on the flow time, so :meth:`sample` computes it once per chunk."""
         # Padded condition tokens are zeroed before any computation and excluded by the
         # attention mask, so their content cannot reach the output (not even NaN/inf).
+        cond = cond.to(self.weight_dtype)
         cond = torch.where(cond_mask[..., None], cond, torch.zeros((), dtype=cond.dtype, device=cond.device))
-        context = self.cond_proj(self.cond_norm(cond))
+        return self.cond_proj(self.cond_norm(cond))
 
-        tau = sinusoidal_embedding(self._time_buckets(t), self.hidden_dim).to(noisy_actions.dtype)
+    def _velocity(self, noisy_actions: Tensor, t: Tensor, context: Tensor, cond_mask: Tensor, state: Tensor,
+                  kv: list | None = None) -> Tensor:
+        """The network on a projected ``context``; ``kv`` (from :meth:`cross_kv`) replaces each
+        cross-attention block's K/V projection of the context. Inputs of any float dtype meet the
+        weights in the weights' dtype; the time sinusoids are computed in fp32 (an fp32 island:
+        bucket indices up to 1000 and frequencies down to 1e-4 do not survive bf16) before the cast."""
+        wdtype = self.weight_dtype
+        b = noisy_actions.shape[0]
+        tau = sinusoidal_embedding(self._time_buckets(t.float()), self.hidden_dim).to(wdtype)
         temb = self.timestep_encoder(tau)
 
-        state_tok = self.state_encoder(state)[:, None, :]
-        a = self.action_w1(noisy_actions)
+        state_tok = self.state_encoder(state.to(wdtype))[:, None, :]
+        a = self.action_w1(noisy_actions.to(wdtype))
         a = torch.cat([a, tau[:, None, :].expand(-1, self.chunk_size, -1)], dim=-1)
         a = self.action_w3(F.silu(self.action_w2(a))) + self.action_pos_emb[None]
         future = self.future_tokens[None].expand(b, -1, -1)
         x = torch.cat([state_tok, future, a], dim=1)
-
-        for block in self.blocks:
-            x = block(x, temb, context, cond_mask)
+        for i, block in enumerate(self.blocks):
+            x = block(x, temb, context, cond_mask, None if kv is None else kv[i])
 
         shift, scale = self.adaln_out(temb)[:, None, :].chunk(2, dim=-1)
         x = self.proj_out(self.norm_out(x) * (1.0 + scale) + shift)
@@ -386,19 +413,27 @@ class FlowMatchingActionHead(nn.Module):
             valid = valid.repeat_interleave(r, dim=0)
         n = b * r
 
-        zero = torch.zeros((), dtype=actions.dtype, device=device)
+        # noise, times, x_t, the target and the loss are fp32 whatever the weights' dtype (fp32
+        # islands: a bf16 target would carry ~0.4% error into every regression step)
+        actions = actions.float()
+        zero = torch.zeros((), dtype=torch.float32, device=device)
         actions = torch.where(valid, actions, zero)
-        noise = torch.randn(n, h, d, device=device, dtype=actions.dtype, generator=generator)
-        t = self.sample_time(n, device, generator=generator).to(actions.dtype)
+        noise = torch.randn(n, h, d, device=device, dtype=torch.float32, generator=generator)
+        t = self.sample_time(n, device, generator=generator).float()
         tb = t[:, None, None]
         x_t = (1.0 - tb) * noise + tb * actions
         target = actions - noise
 
-        pred = self.velocity(x_t, t, cond, cond_mask, state)
+        pred = self.velocity(x_t, t, cond, cond_mask, state).float()
         sq_err = torch.where(valid, (pred - target).square(), zero)
         return sq_err.sum() / valid.sum().clamp_min(1).to(sq_err.dtype)
 
     # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def cross_kv(self, context: Tensor) -> list[tuple[Tensor, Tensor] | None]:
+        """Per block: the cross-attention K/V of ``context`` (None for self-attention blocks)."""
+        return [block.attn.kv(context) if block.cross_attention else None for block in self.blocks]
+
     @torch.no_grad()
     def sample(
         self,
@@ -407,22 +442,33 @@ class FlowMatchingActionHead(nn.Module):
         state: Tensor,
         num_steps: int | None = None,
         generator: torch.Generator | None = None,
+        noise: Tensor | None = None,
     ) -> Tensor:
-        """Euler-integrate from ``x_0 ~ N(0, I)`` to an action chunk ``a_{t:t+H}`` ``[B, H, D]``.
+        """Euler-integrate from ``x_0 ~ N(0, I)`` to an action chunk ``a_{t:t+H}`` ``[B, H, D]`` (fp32).
 
         ``num_steps`` (default ``num_inference_steps``) = N; ``t_i = i / N``, ``x += v(x, t_i) / N``.
+        ``noise`` ``[B, H, D]`` is ``x_0`` itself (drawn from ``generator`` when None): a batching
+        server draws each request's from that request's own generator. The condition's projection
+        and every cross-attention block's K/V are computed once, not once per step; ``x`` is
+        integrated in fp32 while the network runs in its weights' dtype.
         The module's train/eval mode is left to the caller.
         """
         b = self._check_cond(cond, cond_mask, state)
         n_steps = self.num_inference_steps if num_steps is None else int(num_steps)
         if n_steps < 1:
             raise ValueError(f"num_steps must be >= 1, got {num_steps}")
-        dtype = cond.dtype if cond.is_floating_point() else torch.float32
-        x = torch.randn(b, self.chunk_size, self.action_dim, device=cond.device, dtype=dtype, generator=generator)
+        if noise is None:
+            x = torch.randn(b, self.chunk_size, self.action_dim, device=cond.device, dtype=torch.float32,
+                            generator=generator)
+        else:
+            self._check_chunk("noise", noise, b)
+            x = noise.to(device=cond.device, dtype=torch.float32)
+        context = self.condition(cond, cond_mask)
+        kv = self.cross_kv(context)
         dt = 1.0 / n_steps
         for i in range(n_steps):
-            t = torch.full((b,), i / n_steps, device=cond.device, dtype=dtype)
-            x = x + dt * self.velocity(x, t, cond, cond_mask, state)
+            t = torch.full((b,), i / n_steps, device=cond.device, dtype=torch.float32)
+            x = x + dt * self._velocity(x, t, context, cond_mask, state, kv).float()
         return x
 
 

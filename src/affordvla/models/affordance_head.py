@@ -168,5 +168,7 @@ class TwoWayAffordanceDecoder(nn.Module):
         hq, hp = self.final_norm_q(q), self.final_norm_p(p)
         q = q + self.final_attn(hq, hp + pe, hp, need_weights=False)[0]
         e = self.mask_mlp(self.query_out_norm(q).mean(dim=1))  # [B, dim] mask embedding
-        logits = torch.einsum("bd,bnd->bn", e, self.patch_out_norm(p)) / math.sqrt(self.dim)
+        # the logits' dot product is an fp32 island: a bf16 sum over `dim` products would quantise
+        # the logits that top-k ranks and the BCE reads
+        logits = torch.einsum("bd,bnd->bn", e.float(), self.patch_out_norm(p).float()) / math.sqrt(self.dim)
         return logits.reshape(-1, gh, gw)

@@ -48,6 +48,16 @@ class BackboneOutput:
     aff_states: torch.Tensor | None
     patch_features: torch.Tensor
     grid: tuple[int, int]
+    #: each row's unpadded length (host ints; the sequence layout in the module doc)
+    lengths: list[int] | None = None
+
+    def row(self, i: int) -> "BackboneOutput":
+        """Sample ``i`` alone, its padding cut off: what a batch of one gives for it."""
+        n = self.lengths[i] if self.lengths is not None else self.hidden.shape[1]
+        return BackboneOutput(
+            hidden=self.hidden[i : i + 1, :n], hidden_mask=self.hidden_mask[i : i + 1, :n],
+            aff_states=None if self.aff_states is None else self.aff_states[i : i + 1],
+            patch_features=self.patch_features[i : i + 1], grid=self.grid, lengths=[n])
 
 
 def build_qwen3vl_config(arch: dict[str, Any], token_ids: dict[str, int], vocab_size: int) -> Qwen3VLConfig:
@@ -174,8 +184,10 @@ class Qwen3VLBackbone(nn.Module):
     def visual(self) -> nn.Module:
         return self.model.model.visual
 
-    def build_input_ids(self, instructions: Sequence[str], device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-        """Token ids [B, L] (right-padded) and attention mask [B, L] for the layout in the module doc."""
+    def build_input_ids(self, instructions: Sequence[str], device: torch.device,
+                        return_lengths: bool = False) -> tuple[torch.Tensor, ...]:
+        """Token ids [B, L] (right-padded) and attention mask [B, L] for the layout in the module doc
+        (and, with ``return_lengths``, each row's length as host ints)."""
         n_img = self.vision.num_llm_tokens
         view_block = [self.ids[VISION_START]] + [self.ids[IMAGE_PAD]] * n_img + [self.ids[VISION_END]]
         aff = [self.ids[AFF_TOKEN]] * (self.num_views * self.num_aff_queries)
@@ -192,7 +204,15 @@ class Qwen3VLBackbone(nn.Module):
         for i, r in enumerate(rows):
             ids[i, : len(r)] = torch.tensor(r)
             mask[i, : len(r)] = 1
+        if return_lengths:
+            return ids.to(device), mask.to(device), [len(r) for r in rows]
         return ids.to(device), mask.to(device)
+
+    def row_length(self, instruction: str) -> int:
+        """The unpadded sequence length of a sample with this instruction (the layout above)."""
+        n_img = self.vision.num_llm_tokens
+        return (len(self._prefix) + self.num_views * (n_img + 2) + len(self._tokenize(instruction)) + len(self._suffix)
+                + self.num_views * self.num_aff_queries)
 
     def _rope_positions(self, input_ids, attention_mask, mm_token_type_ids, grid_thw, views: int) -> torch.Tensor:
         """3D M-RoPE position ids [3, B, L] from transformers' ``get_rope_index``, computed once per
@@ -227,15 +247,25 @@ class Qwen3VLBackbone(nn.Module):
         device = images.device
         pixels = preprocess_images(images.flatten(0, 1), self.vision).to(self.visual.dtype)
         pixel_values, grid_thw = patchify(pixels, self.vision)
-        input_ids, attention_mask = self.build_input_ids(instructions, device)
-        is_image = input_ids == self.ids[IMAGE_PAD]
-        mm_token_type_ids = is_image.int()
-        position_ids = self._rope_positions(input_ids, attention_mask, mm_token_type_ids, grid_thw, v)
+        # ids, mask and M-RoPE positions are made on the host (transformers' get_rope_index loops
+        # over rows with .tolist(): on device tensors, a sync per row) and copied over once
+        cpu = torch.device("cpu")
+        ids_cpu, mask_cpu, lengths = self.build_input_ids(instructions, cpu, return_lengths=True)
+        patch = self.vision.patch_size
+        grid_cpu = torch.tensor([[1, pixels.shape[-2] // patch, pixels.shape[-1] // patch]] * (b * v), dtype=torch.long)
+        position_ids = self._rope_positions(ids_cpu, mask_cpu, (ids_cpu == self.ids[IMAGE_PAD]).int(), grid_cpu, v)
+        input_ids, attention_mask = ids_cpu.to(device, non_blocking=True), mask_cpu.to(device, non_blocking=True)
+        position_ids = position_ids.to(device, non_blocking=True)
         embeds = self.model.get_input_embeddings()(input_ids)
         is_aff = input_ids == self.ids[AFF_TOKEN]
-        if self.num_aff_queries > 0:
+        n_aff = v * self.num_aff_queries
+        if n_aff:
+            # the <AFF> rows sit at the end of each row, positions known on the host: an index
+            # write and gather, no boolean-mask gather (which reads the mask back: a device sync)
+            aff_cols = (torch.tensor(lengths)[:, None] - n_aff + torch.arange(n_aff)[None]).to(device, non_blocking=True)
+            aff_rows = torch.arange(b, device=device)[:, None].expand(b, n_aff)
             q = (self.view_embed[:, None, :] + self.aff_queries[None, :, :]).reshape(-1, self.llm_dim)
-            embeds = embeds.masked_scatter(is_aff[..., None], q.to(embeds.dtype).repeat(b, 1))
+            embeds = embeds.index_put((aff_rows, aff_cols), q.to(embeds.dtype)[None].expand(b, -1, -1))
         # One pass: the model runs the vision encoder itself and returns its pre-merger output.
         # With inputs_embeds, transformers finds the image slots by matching the <|image_pad|>
         # embedding row and checks that their count equals the number of image features.
@@ -257,7 +287,8 @@ class Qwen3VLBackbone(nn.Module):
         patches = pre_merger.reshape(b, v, gh * gw, self.vis_dim)
         patches = merge_window_to_raster(patches, (gh, gw), self.vision.merge_size)
         aff_states = None
-        if self.num_aff_queries > 0:
-            aff_states = hidden[is_aff].reshape(b, v, self.num_aff_queries, self.llm_dim)
+        if n_aff:
+            aff_states = hidden[aff_rows, aff_cols].reshape(b, v, self.num_aff_queries, self.llm_dim)
         hidden_mask = attention_mask.bool() & ~is_aff
-        return BackboneOutput(hidden=hidden, hidden_mask=hidden_mask, aff_states=aff_states, patch_features=patches, grid=(gh, gw))
+        return BackboneOutput(hidden=hidden, hidden_mask=hidden_mask, aff_states=aff_states, patch_features=patches,
+                              grid=(gh, gw), lengths=lengths)

@@ -166,12 +166,34 @@ class AffordVLAPolicy(nn.Module):
         return PolicyOutput(loss_act, loss_aff, logits, targets, cond)
 
     # ----------------------------------------------------------------- inference
+    def _heads(self, enc: BackboneOutput, batch: Mapping[str, Any], norm_state: torch.Tensor, num_steps: int | None,
+               generator: torch.Generator | None, noise: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        """Affordance pathway and action sampling on a backbone output: normalised actions (fp32),
+        the logits and the selection where the model has them."""
+        logits, _, cond = self._affordance(enc, batch, "predicted")
+        z, z_mask = self._action_condition(enc, cond)
+        out = {"actions": self.action_head.sample(z, z_mask, norm_state, num_steps=num_steps, generator=generator,
+                                                  noise=noise).float()}
+        if logits is not None:
+            out["affordance_logits"] = logits.float()
+        if cond.weights is not None:
+            out["selection"] = cond.weights.float()
+        return out
+
     @torch.no_grad()
-    def predict_action(self, observation: Mapping[str, Any], num_steps: int | None = None, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+    def predict_action(self, observation: Mapping[str, Any], num_steps: int | None = None,
+                       generator: torch.Generator | None = None, noise: torch.Tensor | None = None,
+                       heads_per_sample: bool = False) -> dict[str, torch.Tensor]:
         """The one inference entry point (serving, sim evaluation).
 
         ``observation``: ``images`` [V, 3, H, W] or [B, V, 3, H, W] uint8, ``instruction`` str or
         list, ``state`` [S] or [B, S] in env units (+ ``masks`` for ``gt``/``external`` sources).
+        ``noise`` [B, H, D]: the flow's starting point x_0 (default: drawn from ``generator``); a
+        batching server passes each request's own draw. ``heads_per_sample``: the backbone runs on
+        the batch, the affordance and action heads on each sample alone (its padding cut off), so
+        a sample's outputs are bit for bit a batch of one's on CPU (BLAS picks other kernels, and
+        another summation order, for a GEMM over 1 row than over 8; the backbone's GEMMs, over
+        hundreds of token rows, agree).
         Returns ``actions`` [B, H, D] in env units, and ``affordance_logits`` [B, V, gh, gw] /
         ``selection`` [B, V, N] where the model has them.
         """
@@ -196,15 +218,16 @@ class AffordVLAPolicy(nn.Module):
                     m = torch.as_tensor(obs[key], dtype=torch.float32)
                     batch[key] = (m[None] if single else m).to(device)
             enc = self.backbone(batch["images"], batch["instruction"])
-            logits, _, cond = self._affordance(enc, batch, "predicted")
-            z, z_mask = self._action_condition(enc, cond)
             norm_state = self.normalizer.state.normalize(state.to(device))
-            actions = self.action_head.sample(z, z_mask, norm_state, num_steps=num_steps, generator=generator)
-            out = {"actions": self.normalizer.action.unnormalize(actions.float())}
-            if logits is not None:
-                out["affordance_logits"] = logits.float()
-            if cond.weights is not None:
-                out["selection"] = cond.weights.float()
+            b = norm_state.shape[0]
+            if heads_per_sample and b > 1:
+                parts = [self._heads(enc.row(i), {k: batch[k][i : i + 1] for k in self.mask_keys() if k in batch},
+                                     norm_state[i : i + 1], num_steps, generator, None if noise is None else noise[i : i + 1])
+                         for i in range(b)]
+                out = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+            else:
+                out = self._heads(enc, batch, norm_state, num_steps, generator, noise)
+            out["actions"] = self.normalizer.action.unnormalize(out["actions"])
             return out
         finally:
             self.train(was_training)

@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from affordvla.registry import Registry
+from affordvla.utils.dtypes import Fp32Buffers
 
 __all__ = [
     "POOLING",
@@ -214,7 +215,7 @@ class TopKStraightThroughPooling(MaskPooling):
         return f"k={self.k}, tau={self.tau}"
 
 
-class AffordanceEmbedder(nn.Module):
+class AffordanceEmbedder(Fp32Buffers):
     """Pooling + W_aff: (P_t [B, N, C_vis], G_t or mask [B, N]) -> r_t [B, C_llm].
 
     ``position_frequencies > 0`` (an extension; the paper's setting is 0) also gives W_aff where

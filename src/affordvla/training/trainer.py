@@ -119,12 +119,17 @@ def build_trainer(cfg: DictConfig, run_dir: Path, extra_callbacks: tuple = (), c
 
             start = "spawn" if "spawn" in strategy else "popen"
             strategy = DDPStrategy(find_unused_parameters=True, start_method=start)
+    from affordvla.training.precision import precision_plugin
+
+    precision = precision_plugin(str(t.precision), deepspeed=t.strategy == "deepspeed")
+    if precision is not None:  # the batch stays fp32 (see affordvla.training.precision)
+        plugins.append(precision)
     kwargs: dict[str, Any] = dict(
         accelerator=t.accelerator,
         devices=t.devices,
         num_nodes=t.num_nodes,
         strategy=strategy,
-        precision=t.precision,
+        precision=None if precision is not None else t.precision,
         max_steps=t.max_steps,
         fast_dev_run=t.fast_dev_run if t.fast_dev_run else False,
         log_every_n_steps=t.log_every_n_steps,
