@@ -296,6 +296,12 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
         "workers": cfg.workers, "venv": cfg.venv, "python": str(python),
         "wall_s": total_s, "policy_load_s": t_policy - t_start, "episodes_wall_s": run_s,
         "episodes_per_min": 60.0 * summary["episodes"] / run_s if run_s > 0 else None,
+        # the policy server's share of the episodes' wall time: near 1, the policy is the limit; low,
+        # the simulators are
+        "server": {"max_batch": server.max_batch, "batch_invariant": server.batch_invariant,
+                   "dtype": str(server.dtype).replace("torch.", ""), "requests": server.stats["requests"],
+                   "batches": server.stats["batches"], "busy_fraction":
+                   server.stats["infer_ms_total"] / 1e3 / run_s if run_s > 0 else None},
         "sim_steps_per_s": summary["sim_steps"] / run_s if run_s > 0 else None,
         "media": media, "config": resolved,
         "policy": {"experiment": policy_cfg.name, "affordance": policy_cfg.affordance.source,

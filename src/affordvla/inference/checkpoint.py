@@ -66,7 +66,28 @@ def stored_config(config: dict[str, Any]) -> DictConfig:
     ah = config.get("action_head")
     if isinstance(ah, dict) and "block" not in ah:
         config["action_head"] = {**ah, "block": "adaln_zero"}
-    return OmegaConf.merge(OmegaConf.structured(FitConfig), config)
+    schema = OmegaConf.structured(FitConfig)
+    dropped: list[str] = []
+    config = _known_keys(schema, config, "", dropped)
+    if dropped:  # keys a later release removed (e.g. report.mask_samples): they build nothing
+        log.warning("checkpoint config: ignoring %d key(s) the schema no longer has: %s", len(dropped),
+                    ", ".join(dropped[:8]))
+    return OmegaConf.merge(schema, config)
+
+
+def _known_keys(schema, data, prefix: str, dropped: list[str]):
+    """``data`` without the keys a structured (dataclass) ``schema`` node lacks, recursively; maps
+    typed as Dict[str, ...] keep every key."""
+    if not isinstance(data, dict) or not OmegaConf.is_dict(schema) or OmegaConf.get_type(schema) in (dict, None):
+        return data
+    out = {}
+    for key, value in data.items():
+        if key not in schema:
+            dropped.append(f"{prefix}{key}")
+            continue
+        node = schema._get_node(key)
+        out[key] = _known_keys(node, value, f"{prefix}{key}.", dropped) if OmegaConf.is_dict(node) else value
+    return out
 
 
 def checkpoint_config(ckpt: dict[str, Any]) -> DictConfig:

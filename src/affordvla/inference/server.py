@@ -33,6 +33,7 @@ from affordvla_client.protocol import PROTOCOL_VERSION, ProtocolError, pack, unp
 
 from affordvla import cli
 from affordvla.errors import ConfigError
+from affordvla.models.invariance import batch_invariant
 
 log = logging.getLogger("affordvla.serve")
 
@@ -86,9 +87,9 @@ class PolicyServer:
     that arrived within ``batch_window_ms`` of each other (up to ``max_batch``, same image size) as
     one forward pass. A request's reply is what it alone would get: its x_0 is drawn from its own
     generator (``noise_seed``) or, in arrival order, from the server's. With ``batch_invariant``
-    (the default on CPU) a batch holds instructions of one token length only and the heads run
-    request by request after the batched backbone (``predict_action(heads_per_sample=True)``), so
-    batched and serialised replies agree bit for bit; on CUDA everything runs batched (cuBLAS
+    (the default on CPU) a batch holds instructions of one token length only (no padding) and the
+    layers that read a few rows per request run request by request (:mod:`affordvla.models.invariance`),
+    so batched and serialised replies agree bit for bit; on CUDA everything runs batched (cuBLAS
     picks kernels by shape anyway) and replies agree to float rounding. A slow or malformed client holds up only its own thread."""
 
     def __init__(self, policy, cfg, checkpoint: str | Path = "", host: str = "127.0.0.1", port: int = 0,
@@ -118,6 +119,7 @@ class PolicyServer:
         self.log_every = log_every
         self.stats = {"requests": 0, "errors": 0, "infer_ms_total": 0.0, "clients": 0, "batches": 0}
         self._stats_lock = threading.Lock()
+        self._connected = 0  # open connections: a batch closes early once each has a request queued
         self.metadata = {
             "type": "metadata", "protocol": PROTOCOL_VERSION, "server": "affordvla.serve",
             "checkpoint": str(checkpoint), "global_step": global_step, "views": self.views,
@@ -233,7 +235,8 @@ class PolicyServer:
     # ---- batching ---------------------------------------------------------------------------
     def _batches(self) -> None:
         """The batcher thread: a batch opens with the first queued request and closes after
-        ``batch_window_ms`` or at ``max_batch``; requests with another key (:meth:`_batch_key`) wait for the next."""
+        ``batch_window_ms``, at ``max_batch``, or once every open connection has a request queued
+        (sim workers have one request in flight each: waiting longer gains nothing); requests with another key (:meth:`_batch_key`) wait for the next."""
         held: list[_Queued] = []
         while True:
             first = held.pop(0) if held else self._queue.get()
@@ -246,6 +249,8 @@ class PolicyServer:
                     held.remove(other)
                     batch.append(other)
             while len(batch) < self.max_batch:
+                if len(batch) + len(held) >= self._connected:  # every client's request is here: no point waiting
+                    break
                 wait = deadline - time.perf_counter()
                 try:
                     item = self._queue.get(timeout=wait) if wait > 0 else self._queue.get_nowait()
@@ -298,9 +303,8 @@ class PolicyServer:
         obs = {"images": torch.stack([item.obs["images"] for item in batch]),
                "state": torch.stack([item.obs["state"] for item in batch]),
                "instruction": [item.obs["instruction"] for item in batch]}
-        with torch.inference_mode():
-            out = self.policy.predict_action(obs, num_steps=self.num_steps, noise=noise,
-                                             heads_per_sample=self.batch_invariant)
+        with torch.inference_mode(), batch_invariant(len(batch) if self.batch_invariant else 1):
+            out = self.policy.predict_action(obs, num_steps=self.num_steps, noise=noise)
         return [{k: v[i] for k, v in out.items()} for i in range(len(batch))]
 
     def handle(self, data: Any) -> dict[str, Any]:
@@ -348,13 +352,18 @@ class PolicyServer:
         return reply
 
     def _connection(self, ws) -> None:
-        self.stats["clients"] += 1
+        with self._stats_lock:
+            self.stats["clients"] += 1
+            self._connected += 1
         try:
             ws.send(pack(self.metadata))
             for data in ws:
                 ws.send(pack(self.handle(data)))
         except ConnectionClosed:
             pass
+        finally:
+            with self._stats_lock:
+                self._connected -= 1
 
     def _health(self, connection, request):
         if request.path.rstrip("/") in ("/healthz", "/health"):

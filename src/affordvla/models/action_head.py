@@ -30,6 +30,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from affordvla.models.invariance import per_sample
+
 __all__ = ["FlowMatchingActionHead"]
 
 
@@ -95,7 +97,7 @@ class _GrootBlock(nn.Module):
         self.mlp = _feed_forward(dim, dropout)
 
     def forward(self, x: Tensor, temb: Tensor, context: Tensor, context_mask: Tensor, kv=None) -> Tensor:
-        scale, shift = self.adaln(temb)[:, None, :].chunk(2, dim=-1)
+        scale, shift = per_sample(self.adaln, temb)[:, None, :].chunk(2, dim=-1)
         h = self.norm1(x) * (1.0 + scale) + shift
         x = x + (self.attn(h, context, context_mask, kv) if self.cross_attention else self.attn(h, h, None))
         return x + self.mlp(self.norm2(x))
@@ -118,7 +120,7 @@ class _DiTBlock(nn.Module):
         nn.init.zeros_(self.adaln[1].bias)
 
     def forward(self, x: Tensor, temb: Tensor, context: Tensor, context_mask: Tensor, kv=None) -> Tensor:
-        shift1, scale1, gate1, shift2, scale2, gate2 = self.adaln(temb)[:, None, :].chunk(6, dim=-1)
+        shift1, scale1, gate1, shift2, scale2, gate2 = per_sample(self.adaln, temb)[:, None, :].chunk(6, dim=-1)
         h = self.norm1(x) * (1.0 + scale1) + shift1
         if self.cross_attention:
             h = self.attn(h, context, context_mask, kv)
@@ -345,9 +347,9 @@ class FlowMatchingActionHead(nn.Module):
         wdtype = self.weight_dtype
         b = noisy_actions.shape[0]
         tau = sinusoidal_embedding(self._time_buckets(t.float()), self.hidden_dim).to(wdtype)
-        temb = self.timestep_encoder(tau)
+        temb = per_sample(self.timestep_encoder, tau)
 
-        state_tok = self.state_encoder(state.to(wdtype))[:, None, :]
+        state_tok = per_sample(self.state_encoder, state.to(wdtype))[:, None, :]
         a = self.action_w1(noisy_actions.to(wdtype))
         a = torch.cat([a, tau[:, None, :].expand(-1, self.chunk_size, -1)], dim=-1)
         a = self.action_w3(F.silu(self.action_w2(a))) + self.action_pos_emb[None]
@@ -356,7 +358,7 @@ class FlowMatchingActionHead(nn.Module):
         for i, block in enumerate(self.blocks):
             x = block(x, temb, context, cond_mask, None if kv is None else kv[i])
 
-        shift, scale = self.adaln_out(temb)[:, None, :].chunk(2, dim=-1)
+        shift, scale = per_sample(self.adaln_out, temb)[:, None, :].chunk(2, dim=-1)
         x = self.proj_out(self.norm_out(x) * (1.0 + scale) + shift)
         return self.action_decoder(x[:, -self.chunk_size :])
 

@@ -51,14 +51,6 @@ class BackboneOutput:
     #: each row's unpadded length (host ints; the sequence layout in the module doc)
     lengths: list[int] | None = None
 
-    def row(self, i: int) -> "BackboneOutput":
-        """Sample ``i`` alone, its padding cut off: what a batch of one gives for it."""
-        n = self.lengths[i] if self.lengths is not None else self.hidden.shape[1]
-        return BackboneOutput(
-            hidden=self.hidden[i : i + 1, :n], hidden_mask=self.hidden_mask[i : i + 1, :n],
-            aff_states=None if self.aff_states is None else self.aff_states[i : i + 1],
-            patch_features=self.patch_features[i : i + 1], grid=self.grid, lengths=[n])
-
 
 def build_qwen3vl_config(arch: dict[str, Any], token_ids: dict[str, int], vocab_size: int) -> Qwen3VLConfig:
     """A ``Qwen3VLConfig`` from the flat architecture fields of ``BackboneConfig``."""

@@ -22,6 +22,7 @@ from affordvla.models.action_head import FlowMatchingActionHead
 from affordvla.models.affordance_head import TwoWayAffordanceDecoder
 from affordvla.models.affordance_source import AffordanceSource, Conditioning
 from affordvla.models.backbone import BackboneOutput, Qwen3VLBackbone
+from affordvla.models.invariance import per_sample
 from affordvla.models.pooling import AffordanceEmbedder
 
 POOL_WITH = ("gt", "predicted")
@@ -119,9 +120,9 @@ class AffordVLAPolicy(nn.Module):
         logits = None
         if self.affordance_head is not None:
             assert enc.aff_states is not None
-            logits = self.affordance_head(
-                enc.aff_states.flatten(0, 1), enc.patch_features.flatten(0, 1), enc.grid
-            ).reshape(b, v, *enc.grid)
+            # per request inside batch_invariant (its query path is a few rows per request)
+            logits = per_sample(lambda a, p: self.affordance_head(a, p, enc.grid),
+                                enc.aff_states.flatten(0, 1), enc.patch_features.flatten(0, 1)).reshape(b, v, *enc.grid)
         full = {**{k: batch[k] for k in self.mask_keys() if k in batch}, **self.source.provide_masks(batch)}
         masks = {key: masks_to_patch_grid(m, enc.grid) for key, m in full.items()}
         cond = self.source.condition(
@@ -182,18 +183,15 @@ class AffordVLAPolicy(nn.Module):
 
     @torch.no_grad()
     def predict_action(self, observation: Mapping[str, Any], num_steps: int | None = None,
-                       generator: torch.Generator | None = None, noise: torch.Tensor | None = None,
-                       heads_per_sample: bool = False) -> dict[str, torch.Tensor]:
+                       generator: torch.Generator | None = None, noise: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """The one inference entry point (serving, sim evaluation).
 
         ``observation``: ``images`` [V, 3, H, W] or [B, V, 3, H, W] uint8, ``instruction`` str or
         list, ``state`` [S] or [B, S] in env units (+ ``masks`` for ``gt``/``external`` sources).
         ``noise`` [B, H, D]: the flow's starting point x_0 (default: drawn from ``generator``); a
-        batching server passes each request's own draw. ``heads_per_sample``: the backbone runs on
-        the batch, the affordance and action heads on each sample alone (its padding cut off), so
-        a sample's outputs are bit for bit a batch of one's on CPU (BLAS picks other kernels, and
-        another summation order, for a GEMM over 1 row than over 8; the backbone's GEMMs, over
-        hundreds of token rows, agree).
+        batching server passes each request's own draw (and runs this inside
+        :func:`affordvla.models.invariance.batch_invariant`, so that a request's outputs are bit
+        for bit a batch of one's).
         Returns ``actions`` [B, H, D] in env units, and ``affordance_logits`` [B, V, gh, gw] /
         ``selection`` [B, V, N] where the model has them.
         """
@@ -219,14 +217,7 @@ class AffordVLAPolicy(nn.Module):
                     batch[key] = (m[None] if single else m).to(device)
             enc = self.backbone(batch["images"], batch["instruction"])
             norm_state = self.normalizer.state.normalize(state.to(device))
-            b = norm_state.shape[0]
-            if heads_per_sample and b > 1:
-                parts = [self._heads(enc.row(i), {k: batch[k][i : i + 1] for k in self.mask_keys() if k in batch},
-                                     norm_state[i : i + 1], num_steps, generator, None if noise is None else noise[i : i + 1])
-                         for i in range(b)]
-                out = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
-            else:
-                out = self._heads(enc, batch, norm_state, num_steps, generator, noise)
+            out = self._heads(enc, batch, norm_state, num_steps, generator, noise)
             out["actions"] = self.normalizer.action.unnormalize(out["actions"])
             return out
         finally:

@@ -23,6 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from affordvla.models.invariance import per_sample
 from affordvla.registry import Registry
 from affordvla.utils.dtypes import Fp32Buffers
 
@@ -266,7 +267,7 @@ class AffordanceEmbedder(Fp32Buffers):
             ang = centroid.unsqueeze(-1) * self.freqs  # [B, 2, F]
             pos = torch.cat([ang.sin(), ang.cos()], dim=-1).flatten(1)  # [B, 4F]
             x = torch.cat([x, pos.to(x.dtype)], dim=-1)
-        return self.w_aff(x)
+        return per_sample(self.w_aff, x)
 
     def from_logits(self, features: Tensor, logits: Tensor) -> tuple[Tensor, PoolingOutput]:
         """r_t = W_aff(pool(P_t, G_t)) with the predicted logits."""
