@@ -99,8 +99,13 @@ def timed(fn: Callable[[], Any]) -> tuple[float, Any]:
     gc_was_enabled = gc.isenabled()
     gc.disable()
     try:
+        cuda = torch.cuda.is_available() and torch.cuda.is_initialized()
+        if cuda:  # kernels queued before the call are not this call's
+            torch.cuda.synchronize()
         t0 = time.perf_counter()
         result = fn()
+        if cuda:  # a CUDA call returns when its kernels are queued, not done
+            torch.cuda.synchronize()
         elapsed = (time.perf_counter() - t0) * 1e3
     finally:
         if gc_was_enabled:
@@ -193,7 +198,8 @@ def train_step(v: Variant, batch: dict) -> float:
 
 
 def infer(v: Variant, observation: dict, seed: int) -> torch.Tensor:
-    out = v.policy.predict_action(observation, generator=torch.Generator().manual_seed(seed))
+    device = next(v.policy.parameters()).device  # the noise is drawn where the policy runs
+    out = v.policy.predict_action(observation, generator=torch.Generator(device=device).manual_seed(seed))
     return out["actions"]
 
 

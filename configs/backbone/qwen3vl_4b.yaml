@@ -14,6 +14,8 @@ mrope_section: [24, 20, 20]
 rope_theta: 5000000.0
 max_position_embeddings: 262144
 tie_word_embeddings: true
+# Qwen3-VL's vocabulary: a random-init build (dry runs, GPU benchmarks) counts its embedding
+embedding_rows: 151936
 vision_depth: 24
 vision_hidden_size: 1024
 vision_intermediate_size: 4096

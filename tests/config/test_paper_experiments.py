@@ -47,7 +47,12 @@ def test_paper_experiment_dry_run_away_from_the_cluster(compose, name, tmp_path,
     result = run(cfg, tmp_path)
     report = json.loads((tmp_path / "dry_run.json").read_text())
     assert result["checkpoint"] is None and report == json.loads(json.dumps(result["dry_run"], default=str))
-    assert 4.0e9 < report["parameters"]["vlm"] < 4.2e9  # Qwen3-VL-4B's language model + vision encoder
+    # Qwen3-VL-4B's language model + vision encoder, its 151,936-row embedding included (4.44B)
+    assert 4.3e9 < report["parameters"]["vlm"] < 4.6e9
+    mem = report["memory_estimate"]  # ZeRO-2 bf16: bf16 weights + fp32 grads, master and Adam moments sharded
+    n = report["parameters"]["total"]
+    assert mem["sharded_bytes_per_param"] == 16 and mem["shards"] == PAPER[name]["devices"]
+    assert report["memory_estimate_gib_per_device"] == round((2 * n + 16 * n / mem["shards"]) / 2**30, 1)
     assert report["parameters"]["action_head"] > 1e8  # DiT-B
     assert report["batch"]["effective"] == 16 * PAPER[name]["devices"]
     ds = report["strategy"]["deepspeed_config"]["zero_optimization"]

@@ -8,6 +8,7 @@ Lightning launches the second process itself. DeepSpeed compiles its shared-memo
 from __future__ import annotations
 
 import csv
+import json
 import os
 import subprocess
 import sys
@@ -63,6 +64,8 @@ def test_two_process_zero2_trains_shards_and_consolidates(two_process_run):
     single = run / "checkpoints" / "last.consolidated.ckpt"
     ckpt = torch.load(single, weights_only=True)  # the consolidated file needs no unpickling of objects
     assert ckpt["global_step"] == 4 and "affordvla" in ckpt and "optimizer_states" not in ckpt
+    streams = ckpt["affordvla_rng"]["per_rank"]["torch"]  # each rank drew its own noise and times
+    assert streams.shape[0] == 2 and not torch.equal(streams[0], streams[1])
     policy, cfg = load_policy(single)
     assert cfg.trainer.strategy == "deepspeed" and cfg.trainer.devices == 2
     assert all(torch.isfinite(p).all() for p in policy.parameters())
@@ -177,8 +180,9 @@ def test_the_slurm_test_leaves_no_master_address_behind():
 def test_zero2_bf16_trains_on_cpu_with_fp32_stats_and_batch(tmp_path):
     """DeepSpeed's bf16 mode (bf16 parameters and buffers, no autocast) on a CPU process: the path a
     GPU run takes. It used to stop at the first step with `mat1 and mat2 must have the same dtype`."""
-    _fit(tmp_path, "trainer.devices=1", "trainer.precision=bf16-mixed", "trainer.max_steps=3",
-         "callbacks.checkpoint_every_n_steps=3")
+    proc = _fit(tmp_path, "trainer.devices=1", "trainer.precision=bf16-mixed", "trainer.max_steps=3",
+                "callbacks.checkpoint_every_n_steps=3")
+    assert "DeepSpeed process group backend: gloo" in proc.stdout
     states = torch.load(tmp_path / "checkpoints" / "last.ckpt" / "checkpoint" / "mp_rank_00_model_states.pt",
                         weights_only=False)
     assert states["ds_config"]["bf16"]["enabled"] is True
@@ -188,3 +192,12 @@ def test_zero2_bf16_trains_on_cpu_with_fp32_stats_and_batch(tmp_path):
     assert all(v == v for v in _losses(tmp_path).values())  # finite, logged
     policy, _ = load_policy(tmp_path / "checkpoints" / "last.ckpt")
     assert all(torch.isfinite(p).all() for p in policy.parameters())
+
+
+def test_two_process_zero2_with_the_run_report_validates_on_every_rank(tmp_path):
+    """The report's final held-out validation is collective: with rank 0 alone calling it, the run
+    hung at its first all-reduce."""
+    _fit(tmp_path, "trainer.devices=2", "report.enabled=true", "trainer.limit_val_batches=1", "trainer.max_steps=3",
+         "callbacks.checkpoint_every_n_steps=3", timeout=300)
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert "val/action_mse" in metrics and (tmp_path / "report").exists()

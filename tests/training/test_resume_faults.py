@@ -8,6 +8,7 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
+import torch
 
 from affordvla.training.fit import compose_config, run
 from affordvla.training.resume import remove_stale_checkpoint_temps
@@ -87,3 +88,46 @@ def test_rows_at_the_checkpoint_step_keep_only_its_own_evaluation(tmp_path, keys
     w.keep_until_step = 4
     assert w._keep({"step": "3", "train/loss": "1"}) and not w._keep({"step": "5", "sim_eval/success_rate": "1"})
     assert w._keep({"step": "4", "epoch": "0", **keys}) is kept
+
+
+def test_each_rank_draws_its_own_stream_and_gets_it_back_on_resume():
+    """seed_everything seeds every rank alike: rank r > 0 re-seeds at train start (rank 0 keeps the
+    shared stream, so one-process runs are unchanged); the checkpoint gathers every rank's stream
+    and each rank continues its own after a resume."""
+    from types import SimpleNamespace
+
+    from affordvla.training.resume import ExactResume
+
+    def trainer(rank, gathered=None):
+        class Strategy:
+            root_device = torch.device("cpu")
+
+            @staticmethod
+            def all_gather(t):
+                return torch.stack([t if r == rank else gathered[r] for r in range(2)]) if gathered else torch.stack([t, t])
+
+        return SimpleNamespace(world_size=2, global_rank=rank, strategy=Strategy(), global_step=7, loggers=[])
+
+    draws = {}
+    states = {}
+    for rank in (0, 1):
+        torch.manual_seed(1234)
+        ExactResume().on_train_start(trainer(rank), None)
+        states[rank] = torch.get_rng_state()
+        draws[rank] = torch.randn(4)
+    assert not torch.equal(draws[0], draws[1])
+    torch.manual_seed(1234)
+    assert torch.equal(torch.randn(4), draws[0])  # rank 0: the shared seed's stream, as in a one-process run
+
+    torch.set_rng_state(states[1])
+    ckpt = {}
+    gathered = {0: states[0], 1: states[1]}
+    ExactResume().on_save_checkpoint(trainer(1, gathered), None, ckpt)
+    per_rank = ckpt["affordvla_rng"]["per_rank"]["torch"]
+    assert per_rank.shape[0] == 2 and not torch.equal(per_rank[0], per_rank[1])
+    torch.manual_seed(99)  # a resumed process starts elsewhere
+    cb = ExactResume()
+    cb.on_load_checkpoint(trainer(1), None, ckpt)
+    cb.on_train_start(trainer(1), None)  # resuming: no re-seed
+    cb.on_train_batch_start(trainer(1), None, None, 0)
+    assert torch.equal(torch.randn(4), draws[1])  # rank 1 continues its own stream

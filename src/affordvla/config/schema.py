@@ -54,6 +54,10 @@ class BackboneConfig:
     allow_random_init: bool = True
     #: vocabulary of the built-in tokenizer (random init only)
     tokenizer_vocab_size: int = 512
+    #: rows of the input/output embedding of a random-init model (null: the tokenizer's vocabulary);
+    #: the 4B preset sets Qwen3-VL's 151,936 so that dry runs, memory estimates and GPU benchmarks
+    #: count the real embedding (the extra rows are never indexed)
+    embedding_rows: Optional[int] = None
     #: LLM hidden size
     text_hidden_size: int = 64
     #: LLM MLP size

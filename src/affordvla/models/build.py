@@ -33,7 +33,7 @@ def build_backbone(cfg: DictConfig, num_aff_queries: int) -> Qwen3VLBackbone:
     else:
         tok = build_offline_tokenizer(bb.tokenizer_vocab_size)
         arch = OmegaConf.to_container(bb, resolve=True)
-        qcfg = build_qwen3vl_config(arch, special_token_ids(tok), len(tok))
+        qcfg = build_qwen3vl_config(arch, special_token_ids(tok), max(len(tok), int(bb.embedding_rows or 0)))
         qcfg._attn_implementation = bb.attn_implementation
         from transformers import Qwen3VLForConditionalGeneration
 

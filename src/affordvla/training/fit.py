@@ -107,9 +107,11 @@ def run(cfg: DictConfig, run_dir: Path | None = None) -> dict:
         log.warning("%d frame(s) failed to decode during training and were skipped (data.skip_bad_frames=true; "
                     "each is named in the log above)", skipped)
     result: dict = {"run_dir": str(run_dir)}
-    if cfg.report.enabled and trainer.is_global_zero:
+    if cfg.report.enabled:
+        # every rank: trainer.validate is collective under DDP/DeepSpeed (rank 0 alone would hang)
         metrics.update(_final_validation(trainer, module, datamodule))
-        result["report"] = str(_write_report(cfg, run_dir, module, datamodule, metrics, schedule))
+        if trainer.is_global_zero:
+            result["report"] = str(_write_report(cfg, run_dir, module, datamodule, metrics, schedule))
     atomic_write_text(run_dir / "metrics.json", json.dumps(metrics, indent=1, sort_keys=True))
     ckpt_dir = run_dir / "checkpoints"
     last = ckpt_dir / "last.ckpt"
@@ -208,11 +210,17 @@ def dry_run(cfg: DictConfig, run_dir: Path) -> dict:
         strat = build_deepspeed_strategy(t)
         report["strategy"]["deepspeed_config"] = strat.config
         n = report["parameters"]["total"]
-        trainable = n
+        trainable = n  # every group is in the optimizer (a frozen stage's at LR 0): its state exists
         shards = world or 1
-        weight_bytes = 2 if t.precision.startswith(("bf16", "16")) else 4
-        # ZeRO-2: weights replicated; gradients and the fp32 master copy + two Adam moments sharded
-        report["memory_estimate_gib_per_device"] = round((weight_bytes * n + (weight_bytes + 12) * trainable / shards) / 2**30, 1)
+        half = t.precision.startswith(("bf16", "16"))
+        # ZeRO-2: the (bf16) weights replicated; sharded: the fp32 gradient partition, the fp32 master
+        # copy (bf16 only: in fp32 the weights are the master) and Adam's two fp32 moments
+        per_param = (4 + 4 + 8) if half else (4 + 8)
+        report["memory_estimate_gib_per_device"] = round(((2 if half else 4) * n + per_param * trainable / shards) / 2**30, 1)
+        report["memory_estimate"] = {"weights_gib": round((2 if half else 4) * n / 2**30, 1),
+                                     "sharded_gib": round(per_param * trainable / shards / 2**30, 1),
+                                     "sharded_bytes_per_param": per_param, "shards": shards,
+                                     "excludes": "activations, DeepSpeed's gradient buckets, the CUDA context"}
         report["checked"].append("strategy: DeepSpeed config built")
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(run_dir / "dry_run.json", json.dumps(report, indent=1, default=str))

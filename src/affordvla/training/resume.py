@@ -61,10 +61,29 @@ def restore_rng(state: dict[str, Any]) -> None:
                         len(cuda), torch.cuda.device_count())
 
 
+#: a rank's torch seeds are the shared seed plus this times its rank (rank 0 keeps the shared one)
+RANK_SEED_STRIDE = 1_000_003
+
+
+def _rank_states(trainer: L.Trainer) -> dict[str, torch.Tensor]:
+    """Every rank's torch CPU (and CUDA) generator state, gathered: [world, bytes] uint8 tensors."""
+    states = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        states["cuda"] = torch.cuda.get_rng_state()
+    device = trainer.strategy.root_device
+    return {k: trainer.strategy.all_gather(v.to(device)).reshape(trainer.world_size, -1).cpu() for k, v in states.items()}
+
+
 class ExactResume(L.Callback):
     """Saves RNG states and the logger run id in every checkpoint; restores the RNG states right
     before the first training batch after a resume, so the resumed run draws the same noise,
-    flow-matching times and dropout masks as an uninterrupted one."""
+    flow-matching times and dropout masks as an uninterrupted one.
+
+    With several processes, each rank draws from its own torch stream: ``seed_everything`` seeds
+    every rank alike, so rank r > 0 re-seeds with ``seed + r * RANK_SEED_STRIDE`` when training
+    starts (otherwise every rank would draw the same flow-matching noise and times for its
+    different samples). Every rank's stream is gathered into the checkpoint and each rank gets its
+    own back on resume."""
 
     def __init__(self) -> None:
         self._pending_rng: dict[str, Any] | None = None
@@ -73,8 +92,15 @@ class ExactResume(L.Callback):
     def state_dict(self) -> dict[str, Any]:  # no callback state of its own; the RNG goes in the top level
         return {}
 
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if trainer.world_size > 1 and trainer.global_rank > 0 and self._pending_rng is None:
+            seed = torch.initial_seed() + RANK_SEED_STRIDE * trainer.global_rank
+            torch.manual_seed(seed)  # CPU and every CUDA device
+
     def on_save_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict[str, Any]) -> None:
         checkpoint[RNG_KEY] = capture_rng()
+        if trainer.world_size > 1:  # every rank runs this hook: the gather is collective
+            checkpoint[RNG_KEY]["per_rank"] = _rank_states(trainer)
         checkpoint[RUN_KEY] = {"logger_ids": logger_ids(trainer), "global_step": int(trainer.global_step)}
 
     def on_load_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict[str, Any]) -> None:
@@ -86,7 +112,20 @@ class ExactResume(L.Callback):
 
     def on_train_batch_start(self, trainer: L.Trainer, pl_module: L.LightningModule, batch: Any, batch_idx: int) -> None:
         if self._pending_rng is not None:
-            restore_rng(self._pending_rng)
+            state = dict(self._pending_rng)
+            per_rank = state.pop("per_rank", None)
+            restore_rng(state)
+            if per_rank is not None and trainer.world_size > 1:
+                if per_rank["torch"].shape[0] == trainer.world_size:
+                    torch.set_rng_state(per_rank["torch"][trainer.global_rank].clone())
+                    if "cuda" in per_rank and torch.cuda.is_available():
+                        torch.cuda.set_rng_state(per_rank["cuda"][trainer.global_rank].clone())
+                else:
+                    log.warning("resume: the checkpoint holds RNG streams of %d ranks, this run has %d; rank %d "
+                                "continues from a re-seeded stream", per_rank["torch"].shape[0], trainer.world_size,
+                                trainer.global_rank)
+                    if trainer.global_rank > 0:
+                        torch.manual_seed(torch.initial_seed() + RANK_SEED_STRIDE * trainer.global_rank)
             self._pending_rng = None
 
     # validation (its flow-matching noise) must not move the training RNG streams: otherwise a run

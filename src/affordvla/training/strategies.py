@@ -60,7 +60,10 @@ class AffordDeepSpeedStrategy(DeepSpeedStrategy):
         return super().root_device
 
     def _get_process_group_backend(self) -> str:
-        return "gloo" if self._on_cpu() else super()._get_process_group_backend()
+        backend = "gloo" if self._on_cpu() else super()._get_process_group_backend()
+        if self.global_rank == 0:
+            print(f"[affordvla] DeepSpeed process group backend: {backend}", flush=True)
+        return backend
 
     # ----------------------------------------------------------------- checkpoints
     def save_checkpoint(self, checkpoint: dict, filepath, storage_options: Any | None = None) -> None:
