@@ -2,7 +2,7 @@
 
 Each run is the real CLI (``python -m affordvla.fit trainer=deepspeed_zero2_cpu``); with 2 devices
 Lightning launches the second process itself. DeepSpeed compiles its shared-memory comm op once
-(~40 s) into ``.cache/torch_extensions``.
+(~40 s) into ``.cache/torch_extensions/<python>-<torch>``.
 """
 
 from __future__ import annotations
@@ -23,7 +23,10 @@ from affordvla.errors import ConfigError
 from affordvla.config.validate import validate
 
 ROOT = Path(__file__).resolve().parents[2]
-ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "TORCH_EXTENSIONS_DIR": str(ROOT / ".cache" / "torch_extensions"),
+# one build folder per stack: the op's build files record the interpreter's paths, so the main venv
+# and .venv-compat (make compat) sharing one folder would rebuild it over each other
+_STACK = f"py{sys.version_info.major}{sys.version_info.minor}-torch{torch.__version__.split('+')[0]}"
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "TORCH_EXTENSIONS_DIR": str(ROOT / ".cache" / "torch_extensions" / _STACK),
        "OMP_NUM_THREADS": "1"}
 # stage 1 (VLM, action head and W_aff frozen) is steps 1-2; weight decay large enough that a
 # frozen-but-decayed weight would show
@@ -140,7 +143,8 @@ def test_consolidate_cli_rejects_a_non_deepspeed_path(tmp_path):
 
 def test_torchrun_launch_script_runs_two_zero2_processes(tmp_path):
     """The documented torchrun route (Lightning's TorchElasticEnvironment), one node, 2 CPU ranks."""
-    env = {**ENV, "NNODES": "1", "GPUS": "2", "RUN_DIR": str(tmp_path / "run"), "MASTER_PORT": "29517"}
+    env = {**ENV, "NNODES": "1", "GPUS": "2", "RUN_DIR": str(tmp_path / "run"), "MASTER_PORT": "29517",
+           "PYTHON": sys.executable}
     proc = subprocess.run(["bash", str(ROOT / "tools" / "cluster" / "torchrun_train.sh"), "trainer=deepspeed_zero2_cpu",
                            "trainer.max_steps=2", "schedule=one_stage_pred", "trainer.enable_progress_bar=false",
                            "trainer.limit_val_batches=0", "data.batch_size=4"],

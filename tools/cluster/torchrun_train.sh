@@ -11,6 +11,6 @@ set -euo pipefail
 : "${RUN_DIR:=runs/torchrun/${RUN_NAME:-affordvla}}"   # fixed, shared by every rank (no per-rank timestamps)
 export HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 TOKENIZERS_PARALLELISM=false
 export TORCH_EXTENSIONS_DIR="${TORCH_EXTENSIONS_DIR:-$PWD/.cache/torch_extensions}"
-exec .venv/bin/torchrun --nnodes="$NNODES" --node_rank="$NODE_RANK" --nproc_per_node="$GPUS" \
+exec "${PYTHON:-.venv/bin/python}" -m torch.distributed.run --nnodes="$NNODES" --node_rank="$NODE_RANK" --nproc_per_node="$GPUS" \
   --master_addr="$MASTER_ADDR" --master_port="$MASTER_PORT" \
   -m affordvla.fit trainer.num_nodes="$NNODES" trainer.devices="$GPUS" run_dir="$RUN_DIR" "$@"

@@ -72,12 +72,14 @@ class StageProgressBar(ProgressBar):
             return
         step = trainer.global_step
         self.bar.n = min(step - self.stage.start, self.stage.length)
-        post = {}
-        for key in self.metrics:
-            v = trainer.callback_metrics.get(key)
-            if v is not None:
-                post[key.split("/")[-1]] = f"{float(v):.3f}"
-        self.bar.set_postfix(post, refresh=False)
+        # reading a loss back is a device sync: only at the logging interval (Lightning syncs then anyway)
+        if step % max(int(trainer.log_every_n_steps), 1) == 0 or step - self.stage.start <= 1:
+            post = {}
+            for key in self.metrics:
+                v = trainer.callback_metrics.get(key)
+                if v is not None:
+                    post[key.split("/")[-1]] = f"{float(v):.3f}"
+            self.bar.set_postfix(post, refresh=False)
         self.bar.refresh()
         if step >= self.stage.end and step < trainer.max_steps:
             self.bar.close()
