@@ -169,3 +169,17 @@ def test_without_batch_invariance_every_length_batches_and_agrees_to_rounding(se
     for job in jobs:
         alone = _concurrently(serial.url, [job], 1)[job]
         np.testing.assert_allclose(together[job]["actions"], alone["actions"], rtol=1e-4, atol=1e-5)
+
+
+def test_requests_still_queued_at_shutdown_get_an_error_not_a_hang(servers):
+    from affordvla.inference.server import PolicyServer, RequestError, _Queued
+
+    _, batched = servers
+    server = PolicyServer(batched.policy, batched.cfg, port=0, max_batch=8).start()
+    items = [_Queued(server._observation({"observation": _obs(i)}), None) for i in range(2)]
+    server._queue.put(None)  # the stop sentinel first: these two stay queued behind it
+    for item in items:
+        server._queue.put(item)
+    server.stop()
+    for item in items:
+        assert item.done.wait(5) and isinstance(item.error, RequestError) and "shutting down" in str(item.error)

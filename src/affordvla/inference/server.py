@@ -236,7 +236,8 @@ class PolicyServer:
     def _batches(self) -> None:
         """The batcher thread: a batch opens with the first queued request and closes after
         ``batch_window_ms``, at ``max_batch``, or once every open connection has a request queued
-        (sim workers have one request in flight each: waiting longer gains nothing); requests with another key (:meth:`_batch_key`) wait for the next."""
+        (sim workers have one request in flight each: waiting longer gains nothing). Requests with
+        another key (:meth:`_batch_key`) wait, oldest first, for a batch of their own."""
         held: list[_Queued] = []
         while True:
             first = held.pop(0) if held else self._queue.get()
@@ -263,7 +264,14 @@ class PolicyServer:
             self._run_batch(batch)
             if stop:
                 break
-        for item in held:  # stopped with requests still queued
+        while True:  # stopped with requests still queued: each gets an error reply, none waits forever
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if item is not None:
+                held.append(item)
+        for item in held:
             item.error = RequestError("the server is shutting down", code="internal")
             item.done.set()
 
