@@ -48,8 +48,6 @@ class BackboneOutput:
     aff_states: torch.Tensor | None
     patch_features: torch.Tensor
     grid: tuple[int, int]
-    #: each row's unpadded length (host ints; the sequence layout in the module doc)
-    lengths: list[int] | None = None
 
 
 def build_qwen3vl_config(arch: dict[str, Any], token_ids: dict[str, int], vocab_size: int) -> Qwen3VLConfig:
@@ -283,4 +281,4 @@ class Qwen3VLBackbone(nn.Module):
             aff_states = hidden[aff_rows, aff_cols].reshape(b, v, self.num_aff_queries, self.llm_dim)
         hidden_mask = attention_mask.bool() & ~is_aff
         return BackboneOutput(hidden=hidden, hidden_mask=hidden_mask, aff_states=aff_states, patch_features=patches,
-                              grid=(gh, gw), lengths=lengths)
+                              grid=(gh, gw))
