@@ -8,7 +8,7 @@ export TRANSFORMERS_OFFLINE := 1
 export WANDB_MODE ?= offline
 export TOKENIZERS_PARALLELISM := false
 
-.PHONY: setup setup-benchmarks sim-venv libero-venv maniskill-venv libero-plus-assets test test-all demo demo-ablations ablate-tiny reproduce-cpu bench bench-train bench-loader lerobot-venv gpu-wheels gpu-check compat clean
+.PHONY: setup setup-benchmarks sim-venv libero-venv maniskill-venv libero-plus-assets test test-all demo demo-spread demo-ablations ablate-tiny reproduce-cpu bench bench-train bench-loader lerobot-venv gpu-wheels gpu-check compat clean
 
 setup: $(STAMP) sim-venv
 
@@ -53,6 +53,15 @@ test-all: setup setup-benchmarks
 demo:
 	$(MAKE) --no-print-directory -j2 setup
 	$(PY) -m affordvla.fit experiment=quickstart
+
+# the demo's success as a spread (README: the main job): its exact config under 3 training seeds x 2 CPU
+# kernel paths (default, ATEN_CPU_CAPABILITY=avx2), 50 held-out sim episodes each, every run then mean
+# and minimum; a first-step probe says which kernel paths change the numbers on this CPU. Rerunning
+# continues where it stopped. SPREAD_ARGS: e.g. name=mine seeds=[0,1,2,3] kernels=[default,avx2,onednn_avx2]
+SPREAD_ARGS ?=
+demo-spread: setup
+	$(PY) -m affordvla.spread experiment=quickstart seeds=[0,1,2] kernels=[default,avx2] \
+	  copy_to=benchmarks/results/spread/quickstart $(SPREAD_ARGS)
 
 # the CPU ablation rows of the README (same task, data, seeds and evaluation as the demo)
 demo-ablations: setup

@@ -46,6 +46,7 @@ from affordvla.models.build import build_policy  # noqa: E402
 from affordvla.config.validate import validate  # noqa: E402
 from affordvla.data.datamodule import build_datamodule  # noqa: E402
 from affordvla.training.fit import compose_config  # noqa: E402
+from affordvla.training.compile import compile_parts, compile_seconds  # noqa: E402
 from affordvla.training.module import joint_loss  # noqa: E402
 from affordvla.training.optim import build_optimizer  # noqa: E402
 from affordvla.utils.io import atomic_write_text  # noqa: E402
@@ -56,7 +57,14 @@ VARIANTS = {
     "cache": ["data.cache=memory", "backbone.fused_vision=false"],
     "fused": ["data.cache=none", "backbone.fused_vision=true"],
     "after": ["data.cache=memory", "backbone.fused_vision=true"],
+    # issue 20's features, each on top of `after`, then all together (the demo's settings since)
+    "foreach": ["data.cache=memory", "backbone.fused_vision=true", "optim.foreach=true"],
+    "compile_head": ["data.cache=memory", "backbone.fused_vision=true", "trainer.compile=[action_head]"],
+    "compiled": ["data.cache=memory", "backbone.fused_vision=true", "optim.foreach=true",
+                 "trainer.compile=[action_head,language_model]"],
 }
+#: the variants a plain run measures (all: --variants before cache fused after foreach compile_head compiled)
+DEFAULT_VARIANTS = ["before", "after", "foreach", "compile_head", "compiled"]
 
 
 class Variant:
@@ -73,6 +81,11 @@ class Variant:
         torch.manual_seed(cfg.seed)
         self.policy = build_policy(cfg, stats)
         self.policy.train()
+        self.compiled = list(cfg.trainer.compile)
+        if self.compiled:
+            compile_parts(self.policy, self.compiled, cfg.trainer.compile_mode)
+        self.warmup_s: list[float] = []
+        self.compile_s = 0.0
         self.opt, self.sched = build_optimizer(self.policy.parameter_groups(), cfg.optim, self.schedule)
         self.stage = self.schedule.stages[-1]
         self.clip = float(cfg.trainer.gradient_clip_val or 0.0)
@@ -151,7 +164,8 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--profile-repeats", type=int, default=8)
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
-    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--compile-warmup", type=int, default=5, help="extra warm-up steps of compiled variants")
+    ap.add_argument("--variants", nargs="+", default=DEFAULT_VARIANTS, choices=list(VARIANTS))
     ap.add_argument("--override", action="append", default=[], help="extra fit override for every variant")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "train_throughput.json"))
     args = ap.parse_args(argv)
@@ -164,8 +178,12 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
     variants = [Variant(n, VARIANTS[n], dataset, args.override) for n in args.variants]
     for v in variants:
-        for _ in range(args.warmup):
-            v.step()
+        # compiled variants: extra warm-up steps, so the recompile at the first new sequence length
+        # (dynamic shapes from then on) happens before timing; compile time is reported on its own
+        c0 = compile_seconds()
+        for _ in range(args.warmup + (args.compile_warmup if v.compiled else 0)):
+            v.warmup_s.append(v.step())
+        v.compile_s = compile_seconds() - c0
     for r in range(args.rounds):
         order = variants[r % len(variants):] + variants[: r % len(variants)]
         for v in order:
@@ -179,7 +197,8 @@ def main(argv=None) -> int:
             "overrides": VARIANTS[v.name], "steps": len(v.times), "step_ms_median": round(med * 1e3, 1),
             "step_ms_p90": round(sorted(v.times)[int(0.9 * (len(v.times) - 1))] * 1e3, 1),
             "samples_per_s": round(v.batch_size / med, 1), "speedup_vs_before": round(base_med / med, 2),
-            "data_setup_s": round(v.setup_s, 1),
+            "data_setup_s": round(v.setup_s, 1), "compile_s": round(v.compile_s, 1),
+            "warmup_s": round(sum(v.warmup_s), 1),
         }
     prof_v = next((v for v in variants if v.name == "after"), variants[-1])
     profile = profile_parts(prof_v, args.profile_repeats)
@@ -193,9 +212,10 @@ def main(argv=None) -> int:
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(Path(args.out), json.dumps(result, indent=1))
-    print(f"{'variant':8} {'step ms':>8} {'p90':>7} {'samples/s':>10} {'x before':>9}")
+    print(f"{'variant':12} {'step ms':>8} {'p90':>7} {'samples/s':>10} {'x before':>9} {'compile s':>10}")
     for name, row in rows.items():
-        print(f"{name:8} {row['step_ms_median']:8.1f} {row['step_ms_p90']:7.1f} {row['samples_per_s']:10.1f} {row['speedup_vs_before']:9.2f}")
+        print(f"{name:12} {row['step_ms_median']:8.1f} {row['step_ms_p90']:7.1f} {row['samples_per_s']:10.1f} "
+              f"{row['speedup_vs_before']:9.2f} {row['compile_s']:10.1f}")
     print("profile of one step (ms, median):", ", ".join(f"{k} {v}" for k, v in profile.items()),
           f"| sum {result['profile_sum_ms']}")
     print(f"wrote {args.out}")

@@ -16,7 +16,7 @@ defaults:
 
 scale:
   name: cpu
-  description: the demo's settings on CPU (tiny model, 100 pick_cube episodes, 2000 steps, 50 sim episodes); ~13 min
+  description: the demo's settings on CPU (tiny model, 100 pick_cube episodes, 2000 steps with a weight EMA, 50 sim episodes); ~12 min
   # The paper's stage 1 freezes a pretrained VLM; this VLM starts from random weights, so stage 1
   # trains it with the affordance head on the mask loss (action head and W_aff still frozen).
   stage1:
@@ -43,8 +43,17 @@ optim:
   lr_vlm: 6.0e-4
   lr_action_head: 2.0e-3
   lr_rest: 2.0e-3
+  foreach: true          # one multi-tensor AdamW update instead of a loop over ~220 parameters
+  # evaluate (and serve) the moving average of the weights, not the last step's (issue 20: the last
+  # weights' success moved by 30 points with the CPU's rounding)
+  ema:
+    enabled: true
+    decay: 0.999
 trainer:
   max_steps: 2000
+  # the DiT's network and the VLM's decoder layers compiled for training (inductor's C++ kernels;
+  # ~1 min of compilation inside the first steps, counted in the run's time)
+  compile: [action_head, language_model]
   val_check_interval: 1000
   num_sanity_val_steps: 0
 callbacks:

@@ -42,7 +42,7 @@ from affordvla.errors import ConfigError, InputError
 
 #: every ``python -m affordvla.<command>`` (each module has ``COMMAND`` or ``_command`` and ``main``;
 #: ``affordvla-<command>`` console scripts in pyproject.toml call the same ``main``)
-COMMANDS = ("fit", "validate", "evaluate", "ablate", "sweep", "tables", "record", "annotate", "convert",
+COMMANDS = ("fit", "validate", "evaluate", "ablate", "spread", "sweep", "tables", "record", "annotate", "convert",
             "serve", "export", "consolidate")
 HELP_FLAGS = ("-h", "--help", "help")
 USAGE_EXIT = 2
@@ -268,7 +268,13 @@ def _check_choices(schema: type, cfg: DictConfig, prefix: str = "") -> None:
             continue
         choices = _choices(f)
         value = cfg[f.name]
-        if choices is not None and value is not None and value not in choices:
+        if choices is None or value is None:
+            continue
+        if OmegaConf.is_list(value):  # a list key: every entry one of the choices
+            bad = [v for v in value if v not in choices]
+            if bad:
+                raise ConfigError(f"{prefix}{f.name}: {', '.join(map(repr, bad))} not valid; valid choices: {', '.join(choices)}")
+        elif value not in choices:
             raise ConfigError(f"{prefix}{f.name}={value!r} is not a valid choice; valid choices: {', '.join(choices)}")
 
 

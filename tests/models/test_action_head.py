@@ -413,3 +413,37 @@ def test_bf16_weights_train_and_sample_with_fp32_islands():
 
     emb = sinusoidal_embedding(torch.tensor([998.0, 999.0]), 32)
     assert emb.dtype == torch.float32 and not torch.equal(emb[0], emb[1])
+
+
+def test_repeated_draws_project_the_condition_once_and_match_the_repeated_batch():
+    """R noise draws per sample: the condition's projection and the cross-attention K/V run on B rows
+    (not B x R), and the loss and every gradient equal those of the batch repeated R times."""
+    torch.manual_seed(0)
+    r = 4
+    head = make_head(repeated_diffusion_steps=r)
+    perturb(head)
+    cond, cond_mask, state, actions = make_batch()
+    rows = []
+    handle = head.cond_proj.register_forward_hook(lambda m, inp, out: rows.append(inp[0].shape[0]))
+    try:
+        loss = head(cond, cond_mask, state, actions, generator=gen(3))
+    finally:
+        handle.remove()
+    assert rows == [B]
+    loss.backward()
+    grads = {n: p.grad.clone() for n, p in head.named_parameters()}
+    head.zero_grad(set_to_none=True)
+    # the same draws on the explicitly repeated batch
+    g = gen(3)
+    n = B * r
+    noise = torch.randn(n, H, D, generator=g)
+    t = head.sample_time(n, "cpu", generator=g)
+    rep = lambda x: x.repeat_interleave(r, dim=0)  # noqa: E731
+    a = rep(actions)
+    x_t = (1 - t[:, None, None]) * noise + t[:, None, None] * a
+    pred = head.velocity(x_t, t, rep(cond), rep(cond_mask), rep(state))
+    expected = (pred - (a - noise)).square().mean()
+    expected.backward()
+    assert torch.allclose(loss, expected, rtol=1e-5, atol=1e-6)
+    for name, p in head.named_parameters():
+        assert torch.allclose(grads[name], p.grad, rtol=1e-4, atol=1e-6), name

@@ -276,11 +276,13 @@ def check_configs(settings: Settings, jobs: Sequence[Job]) -> None:
 
 
 # ============================================================================ subprocesses
-def _run_logged(cmd: Sequence[str], log_path: Path, timeout_s: float | None, echo: bool) -> tuple[int, bool, float]:
-    """Run ``cmd`` in its own process group, output to ``log_path`` (and the console with ``echo``).
-    Returns (returncode, timed_out, wall seconds); the whole group is killed on timeout or Ctrl-C."""
+def _run_logged(cmd: Sequence[str], log_path: Path, timeout_s: float | None, echo: bool,
+                env: dict[str, str] | None = None) -> tuple[int, bool, float]:
+    """Run ``cmd`` in its own process group (in ``env``, default this process's environment), output
+    to ``log_path`` (and the console with ``echo``). Returns (returncode, timed_out, wall seconds);
+    the whole group is killed on timeout or Ctrl-C."""
     log_path.parent.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ)
+    env = dict(os.environ if env is None else env)
     env.setdefault("PYTHONUNBUFFERED", "1")
     t0 = time.perf_counter()
     timed_out = threading.Event()

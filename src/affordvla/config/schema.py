@@ -334,6 +334,21 @@ class DataConfig:
 
 
 @dataclass
+class EmaConfig:
+    """An exponential moving average of the weights (:mod:`affordvla.training.ema`): validation,
+    sim evaluation, serving and export use the average instead of the last step's weights."""
+
+    #: keep the average (checkpoints carry it under ``affordvla_ema``)
+    enabled: bool = False
+    #: decay per optimizer step; the average spans about 1 / (1 - decay) steps
+    decay: float = 0.999
+    #: decay min(decay, (1 + n) / (10 + n)) after n updates, so early averages are not stuck at the init
+    warmup: bool = True
+    #: global step from which the average is updated (before it, it follows the weights)
+    start_step: int = 0
+
+
+@dataclass
 class OptimConfig:
     """AdamW with three LR groups (paper: VLM 1e-5, action head 1e-4, rest 2.5e-5), cosine to
     ``min_lr`` after a linear warmup, restarted at each stage. Warmup: ``warmup_steps`` or
@@ -357,6 +372,12 @@ class OptimConfig:
     warmup_steps: Optional[int] = None
     #: warmup as a fraction of each stage
     warmup_ratio: Optional[float] = 0.05
+    #: AdamW's multi-tensor (foreach) update: true, false, or null (torch's default: on for CUDA
+    #: tensors, a per-parameter loop on CPU)
+    foreach: Optional[bool] = None
+    #: AdamW's fused kernel (CPU and CUDA; excludes foreach)
+    fused: bool = False
+    ema: EmaConfig = field(default_factory=EmaConfig)
 
 
 @dataclass
@@ -378,6 +399,12 @@ class DeepSpeedConfig:
     reduce_bucket_size: int = 200_000_000
     #: consolidate the final sharded checkpoint into one file (checkpoints/last.consolidated.ckpt) at the end
     consolidate_at_end: bool = True
+
+
+#: the parts trainer.compile takes (affordvla.training.compile.PARTS builds each)
+COMPILE_PARTS = ("action_head", "language_model", "vision", "affordance_head")
+#: torch.compile modes trainer.compile_mode takes
+COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 
 
 @dataclass
@@ -415,6 +442,11 @@ class TrainerConfig:
     enable_progress_bar: bool = True
     #: cudnn.benchmark
     benchmark: bool = False
+    #: parts of the policy whose forward is torch.compile'd for training (affordvla.training.compile):
+    #: any of COMPILE_PARTS, e.g. [action_head, language_model]; [] = eager
+    compile: List[str] = field(default_factory=list)
+    #: torch.compile mode (null: default; reduce-overhead, max-autotune, max-autotune-no-cudagraphs)
+    compile_mode: Optional[str] = None
 
 
 @dataclass

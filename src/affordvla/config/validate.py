@@ -11,6 +11,7 @@ from pathlib import Path
 from omegaconf import DictConfig
 
 from affordvla.data.datamodule import DATASETS
+from affordvla.config.schema import COMPILE_MODES, COMPILE_PARTS
 from affordvla.errors import ConfigError
 from affordvla.models.affordance_source import AFFORDANCE_SOURCES, build_affordance_source
 from affordvla.models.pooling import POOLING
@@ -143,6 +144,18 @@ def validate(cfg: DictConfig, check_data_paths: bool = True) -> TrainingSchedule
                     "mask (the pooling keys are carried in the config only)", cfg.pooling.name, cfg.affordance.source)
     if cfg.optim.warmup_steps is not None and cfg.optim.warmup_ratio is not None:
         raise ConfigError("set optim.warmup_steps or optim.warmup_ratio, not both (null the other)")
+    bad = [p for p in cfg.trainer.compile if p not in COMPILE_PARTS]
+    if bad:
+        raise ConfigError(f"trainer.compile={list(cfg.trainer.compile)}: unknown part(s) {bad}; valid: {', '.join(COMPILE_PARTS)}")
+    if cfg.trainer.compile_mode is not None and cfg.trainer.compile_mode not in COMPILE_MODES:
+        raise ConfigError(f"trainer.compile_mode={cfg.trainer.compile_mode!r}; valid: {', '.join(COMPILE_MODES)} (or null)")
+    if cfg.optim.fused and cfg.optim.foreach:
+        raise ConfigError("optim.fused=true and optim.foreach=true exclude each other; set one (null or false the other)")
+    ema = cfg.optim.ema
+    if ema.enabled and not 0.0 < ema.decay < 1.0:
+        raise ConfigError(f"optim.ema.decay={ema.decay} must be in (0, 1), e.g. 0.999 (an average over ~1000 steps)")
+    if ema.enabled and not 0 <= ema.start_step < cfg.trainer.max_steps:
+        raise ConfigError(f"optim.ema.start_step={ema.start_step} must be in [0, trainer.max_steps={cfg.trainer.max_steps})")
 
     if not source.has_head and len(schedule.stages) > 1:
         raise ConfigError(

@@ -13,7 +13,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from affordvla.config.schema import FitConfig
 from affordvla.errors import CheckpointError
-from affordvla.models.build import CHECKPOINT_KEY
+from affordvla.models.build import CHECKPOINT_KEY, EMA_KEY
 
 log = logging.getLogger("affordvla")
 
@@ -42,6 +42,24 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     if "state_dict" not in ckpt:
         raise CheckpointError(f"{path}: no 'state_dict' (weights) in the checkpoint")
     return ckpt
+
+
+def policy_state(ckpt: dict[str, Any], weights: str = "ema") -> dict[str, torch.Tensor]:
+    """The policy's weights (names without the ``policy.`` prefix) of a loaded checkpoint: its moving
+    average where it has one (``optim.ema``) and ``weights="ema"``, else the last step's weights.
+    Buffers (normalisation stats, position tables) always come from ``state_dict``."""
+    if weights not in ("ema", "raw"):
+        raise ValueError(f"weights={weights!r}; valid: ema, raw")
+    state = {k[len("policy."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("policy.")}
+    ema = ckpt.get(EMA_KEY)
+    if weights == "ema" and isinstance(ema, dict) and isinstance(ema.get("state_dict"), dict):
+        avg = {k[len("policy."):]: v for k, v in ema["state_dict"].items() if k.startswith("policy.")}
+        unknown = [k for k in avg if k not in state]
+        if unknown:
+            raise CheckpointError(f"the checkpoint's {EMA_KEY} holds {len(unknown)} weight(s) its state_dict lacks, "
+                                  f"e.g. {unknown[:3]}: the file was edited")
+        state.update({k: v.to(state[k].dtype) for k, v in avg.items()})
+    return state
 
 
 def consolidated_path(folder: Path) -> Path:
@@ -171,7 +189,7 @@ def load_policy_and_step(path: str | Path, device: str | torch.device = "cpu", d
             state[alias] = state[original]
         return (*_policy_from(meta, state, str(path), device, dtype), int(meta.get("global_step", 0)))
     ckpt = read_checkpoint(path)
-    state = {k[len("policy."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("policy.")}
+    state = policy_state(ckpt)
     return (*_policy_from(ckpt[CHECKPOINT_KEY], state, str(path), device, dtype), int(ckpt.get("global_step", 0)))
 
 
@@ -202,7 +220,7 @@ def export_policy(checkpoint: str | Path, out: str | Path) -> Path:
     from safetensors.torch import save_file
 
     ckpt = read_checkpoint(checkpoint)
-    state = {k[len("policy."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("policy.")}
+    state = policy_state(ckpt)
     if not state:
         raise KeyError(f"{checkpoint}: no policy weights in the checkpoint")
     unique: dict[str, torch.Tensor] = {}

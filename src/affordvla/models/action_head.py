@@ -407,8 +407,13 @@ class FlowMatchingActionHead(nn.Module):
         valid = step_mask[:, :, None] & dim_mask[:, None, :]  # [B, H, D]
 
         r = self.repeated_diffusion_steps
+        # the condition's projection and every cross-attention block's K/V depend on the sample, not
+        # on its (noise, t) draws: computed once per sample and repeated, not once per draw
+        context = self.condition(cond, cond_mask)
+        kv = [None if not blk.cross_attention else blk.attn.kv(context) for blk in self.blocks]
         if r > 1:
-            cond = cond.repeat_interleave(r, dim=0)
+            kv = [None if x is None else (x[0].repeat_interleave(r, dim=0), x[1].repeat_interleave(r, dim=0)) for x in kv]
+            context = context.repeat_interleave(r, dim=0)
             cond_mask = cond_mask.repeat_interleave(r, dim=0)
             state = state.repeat_interleave(r, dim=0)
             actions = actions.repeat_interleave(r, dim=0)
@@ -426,7 +431,7 @@ class FlowMatchingActionHead(nn.Module):
         x_t = (1.0 - tb) * noise + tb * actions
         target = actions - noise
 
-        pred = self.velocity(x_t, t, cond, cond_mask, state).float()
+        pred = self._velocity(x_t, t, context, cond_mask, state, kv).float()
         sq_err = torch.where(valid, (pred - target).square(), zero)
         return sq_err.sum() / valid.sum().clamp_min(1).to(sq_err.dtype)
 

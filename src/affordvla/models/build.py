@@ -143,3 +143,5 @@ def vision_spec(cfg: DictConfig) -> VisionInputSpec:
 
 
 CHECKPOINT_KEY = "affordvla"
+#: the checkpoint key of the weights' moving average (optim.ema; affordvla.training.ema writes it)
+EMA_KEY = "affordvla_ema"

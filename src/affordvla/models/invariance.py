@@ -34,6 +34,8 @@ def batch_invariant(requests: int) -> Iterator[None]:
 def per_sample(fn: Callable[..., torch.Tensor], *xs: torch.Tensor) -> torch.Tensor:
     """``fn(*xs)``; inside :func:`batch_invariant` with n > 1 requests, ``fn`` applied to each
     request's rows (every x split into n equal parts along dim 0) and the results concatenated."""
+    if torch.compiler.is_compiling():  # compiled training graphs: never inside batch_invariant
+        return fn(*xs)
     n = _REQUESTS.get()
     if n <= 1 or any(x.shape[0] % n for x in xs):
         return fn(*xs)

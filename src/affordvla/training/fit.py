@@ -74,7 +74,7 @@ def run(cfg: DictConfig, run_dir: Path | None = None) -> dict:
 
         remove_stale_checkpoint_temps(run_dir / "checkpoints")
     if cfg.record.enabled:
-        _record_dataset(cfg, run_dir)
+        ensure_recorded(cfg, run_dir)
     schedule = validate(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
@@ -86,6 +86,11 @@ def run(cfg: DictConfig, run_dir: Path | None = None) -> dict:
     stats = datamodule.stats()
     atomic_write_text(run_dir / "norm_stats.json", json.dumps(stats, indent=1))
     policy = build_policy(cfg, stats)
+    if cfg.trainer.compile:
+        from affordvla.training.compile import compile_parts
+
+        log.info("torch.compile for training: %s (mode %s)", ", ".join(compile_parts(
+            policy, list(cfg.trainer.compile), cfg.trainer.compile_mode)), cfg.trainer.compile_mode or "default")
     module = AffordVLAModule(policy, schedule, cfg.optim, checkpoint_meta(cfg, policy))
     n_params = sum(p.numel() for p in policy.parameters())
     log.info("run dir %s | %.2fM parameters | schedule %s", run_dir, n_params / 1e6,
@@ -107,6 +112,17 @@ def run(cfg: DictConfig, run_dir: Path | None = None) -> dict:
         log.warning("%d frame(s) failed to decode during training and were skipped (data.skip_bad_frames=true; "
                     "each is named in the log above)", skipped)
     result: dict = {"run_dir": str(run_dir)}
+    if cfg.trainer.compile and trainer.is_global_zero:
+        from affordvla.training.compile import compile_seconds
+        from affordvla.training.progress import record_phase
+
+        record_phase(run_dir, "compile", compile_seconds(), parts=list(cfg.trainer.compile),
+                     note="inside train (the first steps of each graph), not added to it")
+    from affordvla.training.ema import WeightEMA
+
+    for cb in trainer.callbacks:
+        if isinstance(cb, WeightEMA):  # the final validation, the report and metrics.json: the average
+            cb.hold(module)
     if cfg.report.enabled:
         # every rank: trainer.validate is collective under DDP/DeepSpeed (rank 0 alone would hang)
         metrics.update(_final_validation(trainer, module, datamodule))
@@ -281,8 +297,9 @@ def _print_batch_plan(cfg: DictConfig, trainer, ckpt_path: Path | None) -> None:
     print(msg, flush=True)
 
 
-def _record_dataset(cfg: DictConfig, run_dir: Path) -> None:
-    """``record.enabled``: record or reuse the sim task's dataset, and train on it."""
+def ensure_recorded(cfg: DictConfig, run_dir: Path | None = None) -> None:
+    """``record.enabled``: record or reuse the sim task's dataset, and train on it (``cfg.data``'s
+    source root is set to it); with ``run_dir``, the phase's time goes to its phase log."""
     import time
 
     from affordvla.data.record import ensure_dataset
@@ -306,13 +323,15 @@ def _record_dataset(cfg: DictConfig, run_dir: Path) -> None:
         root = ensure_dataset(rec, log=say)
     except ConfigError as exc:
         raise ConfigError(f"record: {exc}") from None
+    cfg.data.sources[0].root = str(root)
+    if run_dir is None:
+        return
     run_dir.mkdir(parents=True, exist_ok=True)
     meta_path = Path(root) / "meta" / "affordvla_record.json"
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
     record_phase(run_dir, "record", time.perf_counter() - t0, dataset=str(root),
                  reused=bool(lines) and "reusing" in lines[0],
                  episodes=meta.get("episodes_kept"), expert_success=(meta.get("expert_success") or {}).get("rate"))
-    cfg.data.sources[0].root = str(root)
 
 
 def _final_validation(trainer, module, datamodule) -> dict[str, float]:

@@ -50,7 +50,8 @@ def build_optimizer(parts: dict[str, list[nn.Parameter]], cfg: OptimConfig, sche
     groups = lr_groups(parts, cfg)
     if len(cfg.betas) != 2:
         raise ValueError(f"optim.betas={list(cfg.betas)} must have two values")
-    opt = torch.optim.AdamW(groups, betas=tuple(cfg.betas), eps=cfg.eps, weight_decay=cfg.weight_decay)
+    opt = torch.optim.AdamW(groups, betas=tuple(cfg.betas), eps=cfg.eps, weight_decay=cfg.weight_decay,
+                            foreach=cfg.foreach, fused=cfg.fused or None)
     lambdas = [lambda step, peak=g["lr"], part=g["name"]: lr_factor(step, peak, cfg, schedule, part) for g in groups]
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambdas)
     return opt, sched

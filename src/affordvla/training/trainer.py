@@ -87,6 +87,10 @@ def build_callbacks(cfg: DictConfig, run_dir: Path, checkpointing: bool = True) 
     from affordvla.training.resume import ExactResume
 
     callbacks.append(ExactResume())
+    if cfg.optim.ema.enabled:
+        from affordvla.training.ema import WeightEMA
+
+        callbacks.append(WeightEMA(cfg.optim.ema))
     callbacks.append(PhaseTimer(run_dir))
     if cfg.trainer.enable_progress_bar:
         callbacks.append(StageProgressBar())

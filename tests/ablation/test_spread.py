@@ -1,0 +1,93 @@
+"""affordvla.spread: arguments, the run plan and its commands, kernel environments, the probe of
+kernel paths (real subprocesses), and the table's per-run rows, mean and minimum."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from affordvla.ablation import spread
+from affordvla.errors import ConfigError
+from tests.conftest import TEST_SCALE
+
+
+def test_bad_arguments_name_the_key_and_the_choices():
+    with pytest.raises(ConfigError, match="'avx3' not valid; valid choices: default, avx2"):
+        spread.parse_args(["kernels=[default,avx3]"])
+    with pytest.raises(ConfigError, match="did you mean 'seeds'"):
+        spread.parse_args(["seed=[0]"])
+    with pytest.raises(ConfigError, match="distinct"):
+        spread.parse_args(["seeds=[1,1]"])
+    with pytest.raises(ConfigError, match="sets seed, which spread sets per run"):
+        spread.parse_args(["overrides=[seed=3]"])
+    with pytest.raises(ConfigError, match="not an experiment; valid:.*quickstart"):
+        spread.parse_args(["experiment=quikstart"])
+
+
+def test_kernel_env_sets_the_path_and_clears_the_other_switches():
+    base = {"PATH": "/bin", "ATEN_CPU_CAPABILITY": "avx512", "MKL_ENABLE_INSTRUCTIONS": "AVX2"}
+    assert spread.kernel_env("default", base)["PATH"] == "/bin"
+    assert not {"ATEN_CPU_CAPABILITY", "MKL_ENABLE_INSTRUCTIONS"} & set(spread.kernel_env("default", base))
+    env = spread.kernel_env("onednn_avx2", base)
+    assert env["ONEDNN_MAX_CPU_ISA"] == "AVX2" and "ATEN_CPU_CAPABILITY" not in env
+
+
+def test_dry_run_prints_every_run_with_its_environment(tmp_path, capsys):
+    rc = spread.main(["seeds=[0,2]", "kernels=[default,avx2]", f"runs_dir={tmp_path}", "dry_run=true",
+                      "--", "trainer.max_steps=10"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert out.count("[spread]") == 4
+    assert f"{tmp_path}/quickstart/avx2/seed2" in out
+    line = next(x for x in out.splitlines() if "ATEN_CPU_CAPABILITY=avx2" in x)
+    assert "experiment=quickstart seed=0" in line and "trainer.max_steps=10" in line
+
+
+def test_the_experiment_must_evaluate_its_final_checkpoint():
+    with pytest.raises(ConfigError, match="callbacks.sim_eval must evaluate the final checkpoint"):
+        spread.eval_settings(spread.parse_args(["experiment=synthetic_afford_vla"]))
+
+
+def _run(kernel, seed, succ, iou, fails):
+    r = spread.Run(kernel, seed, spread.Path(f"/r/{kernel}/{seed}"), status="ok", successes=succ, episodes=50,
+                   outcomes={"success": succ, **fails}, grasp_err_cm={"missed_grasp": 4.2} if "missed_grasp" in fails else {},
+                   metrics={"val/mask_iou/primary": iou, "val/mask_iou/wrist": 0.9, "val/action_mse": 0.005},
+                   phases={"record": 100.0, "stage1": 60.0, "stage2": 400.0, "train": 460.0, "sim_eval": 50.0})
+    return r
+
+
+def test_table_lists_every_run_then_mean_and_minimum():
+    runs = [_run("default", 0, 40, 0.8, {"missed_grasp": 10}), _run("avx2", 0, 30, 0.7, {"wrong_cube": 20}),
+            spread.Run("avx2", 1, spread.Path("/r/avx2/1"), status="failed", reason="exit 1: boom")]
+    s = spread.summary(runs)
+    assert s["evaluated"] == 2 and s["mean"] == pytest.approx(0.7) and s["min"] == pytest.approx(0.6)
+    assert s["successes"] == 70 and s["episodes"] == 100
+    cfg = spread.parse_args([])
+    probe = {"default": {"loss": "0.5", "grad_norm": "1.0", "cpu_capability": "AVX512"},
+             "avx2": {"loss": "0.50001", "grad_norm": "1.0", "cpu_capability": "AVX2", "changes_numbers": True}}
+    md = spread.render(cfg, runs, probe, {"cpu": "Test CPU", "torch": "2.x", "threads": 2, "commit": "abc",
+                                          "sim": "pick_cube", "trials": 50})
+    assert "| default | 0 | 40/50 = 80% |" in md
+    assert "10 missed grasp (4.2 cm)" in md and "20 wrong cube" in md
+    assert "| avx2 | 1 | failed | exit 1: boom |" in md
+    assert "| **mean** | 2 runs | **70%** | pooled 70/100" in md
+    assert "| **min** | | **60%** |" in md
+    assert "| avx2 | ATEN_CPU_CAPABILITY=avx2 | AVX2 | 0.50001 | 1.0 | yes |" in md
+    assert "| 510 |" in md  # train + sim_eval seconds, not record or the per-stage double count
+
+
+def test_probe_prints_the_first_step_to_every_digit_and_repeats_it():
+    """The probe runs in a fresh process per kernel path; the same path twice gives the same digits
+    (so a difference between paths is the kernels, not noise)."""
+    cmd = [sys.executable, "-m", "affordvla.ablation.kernel_probe", "experiment=synthetic_afford_vla", *TEST_SCALE]
+    outs = []
+    for _ in range(2):
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=spread.kernel_env("default"))
+        assert r.returncode == 0, r.stderr[-2000:]
+        line = next(x for x in r.stdout.splitlines() if x.startswith("KERNEL_PROBE "))
+        outs.append(json.loads(line[len("KERNEL_PROBE "):]))
+    assert outs[0]["loss"] == outs[1]["loss"] and outs[0]["grad_norm"] == outs[1]["grad_norm"]
+    assert float(outs[0]["loss"]) > 0 and len(outs[0]["loss"]) > 8
