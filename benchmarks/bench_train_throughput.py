@@ -52,14 +52,16 @@ from affordvla.training.optim import build_optimizer  # noqa: E402
 from affordvla.utils.io import atomic_write_text  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
+_EAGER = ["trainer.compile=[]", "optim.foreach=null"]
 VARIANTS = {
-    "before": ["data.cache=none", "backbone.fused_vision=false"],
-    "cache": ["data.cache=memory", "backbone.fused_vision=false"],
-    "fused": ["data.cache=none", "backbone.fused_vision=true"],
-    "after": ["data.cache=memory", "backbone.fused_vision=true"],
+    "before": ["data.cache=none", "backbone.fused_vision=false", *_EAGER],
+    "cache": ["data.cache=memory", "backbone.fused_vision=false", *_EAGER],
+    "fused": ["data.cache=none", "backbone.fused_vision=true", *_EAGER],
+    "after": ["data.cache=memory", "backbone.fused_vision=true", *_EAGER],
     # issue 20's features, each on top of `after`, then all together (the demo's settings since)
-    "foreach": ["data.cache=memory", "backbone.fused_vision=true", "optim.foreach=true"],
-    "compile_head": ["data.cache=memory", "backbone.fused_vision=true", "trainer.compile=[action_head]"],
+    "foreach": ["data.cache=memory", "backbone.fused_vision=true", "trainer.compile=[]", "optim.foreach=true"],
+    "compile_head": ["data.cache=memory", "backbone.fused_vision=true", "trainer.compile=[action_head]",
+                     "optim.foreach=null"],
     "compiled": ["data.cache=memory", "backbone.fused_vision=true", "optim.foreach=true",
                  "trainer.compile=[action_head,language_model]"],
 }

@@ -26,6 +26,9 @@ TEST_SIZES = [
     "trainer.enable_progress_bar=false",
     "trainer.log_every_n_steps=1",
     "logger=csv",
+    # eager: compiling takes longer than these few-step runs (tests/training/test_ema_compile.py
+    # checks the compiled path against the eager one)
+    "trainer.compile=[]",
 ]
 TEST_SCALE = ["scale=smoke", *TEST_SIZES]
 

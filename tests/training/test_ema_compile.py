@@ -88,13 +88,14 @@ def test_ema_update_is_the_warmed_up_recurrence():
 
 
 def test_resume_restores_the_average(compose, tmp_path):
-    """4 steps, then resumed to 8: the same average as 8 steps in one go."""
+    """8 steps in one go vs resumed at step 4 from its checkpoint: the same average (and count)."""
     common = [EXP, "trainer.val_check_interval=4", "trainer.limit_val_batches=1", "optim.ema.enabled=true",
-              "optim.ema.decay=0.8", "callbacks.checkpoint_every_n_steps=4"]
-    run(compose(*common, "trainer.max_steps=8"), tmp_path / "one")
-    run(compose(*common, "trainer.max_steps=4"), tmp_path / "two")
-    run(compose(*common, "trainer.max_steps=8", f"ckpt_path={tmp_path / 'two' / 'checkpoints' / 'last.ckpt'}"),
-        tmp_path / "two")
+              "optim.ema.decay=0.8", "callbacks.checkpoint_every_n_steps=4", "trainer.max_steps=8"]
+    run(compose(*common), tmp_path / "one")
+    mid = sorted((tmp_path / "one" / "checkpoints").glob("step*4.ckpt"))
+    assert mid, sorted(p.name for p in (tmp_path / "one" / "checkpoints").iterdir())
+    assert read_checkpoint(mid[0])[EMA_KEY]["updates"] == 4
+    run(compose(*common, f"ckpt_path={mid[0]}"), tmp_path / "two")
     a = read_checkpoint(tmp_path / "one" / "checkpoints" / "last.ckpt")[EMA_KEY]
     b = read_checkpoint(tmp_path / "two" / "checkpoints" / "last.ckpt")[EMA_KEY]
     assert a["updates"] == b["updates"] == 8
@@ -170,6 +171,9 @@ def test_foreach_and_fused_adamw_match_the_loop(compose, flags):
     opt_fast, fast = train(*flags)
     key = flags[0].split(".")[1].split("=")[0]
     assert all(g[key] for g in opt_fast.param_groups)
+    # AdamW divides by sqrt(v): near-zero gradients turn last-bit differences of the two summation
+    # orders into differences up to a fraction of one step (lr); a wrong or missing update is >= lr
+    lr = max(g["lr"] for g in opt_loop.param_groups)
     for n, p in loop.items():
-        assert torch.allclose(p, fast[n], rtol=1e-5, atol=1e-6), n
+        assert (p - fast[n]).abs().max().item() < 0.2 * lr, n
     assert not math.isnan(sum(float(p.sum()) for p in fast.values()))

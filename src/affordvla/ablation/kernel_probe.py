@@ -1,6 +1,6 @@
 """The first training step's loss and gradient norm, printed to every digit, under whatever CPU
 kernel switches the environment holds (``ATEN_CPU_CAPABILITY``, ``ONEDNN_MAX_CPU_ISA``,
-``MKL_ENABLE_INSTRUCTIONS``): two kernel paths that print the same digits round alike on this
+``MKL_ENABLE_INSTRUCTIONS``, ``OMP_NUM_THREADS``): two kernel paths that print the same digits round alike on this
 machine, two that differ will train different weights from the same seed.
 
     python -m affordvla.ablation.kernel_probe experiment=quickstart [seed=0] [fit overrides ...]
@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Sequence
 
 #: the environment switches that pick other CPU kernels (and so another rounding) on one machine
-KERNEL_SWITCHES = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "MKL_ENABLE_INSTRUCTIONS")
+KERNEL_SWITCHES = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "MKL_ENABLE_INSTRUCTIONS", "OMP_NUM_THREADS")
 
 
 def probe(overrides: Sequence[str]) -> dict:

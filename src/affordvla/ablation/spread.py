@@ -53,6 +53,10 @@ KERNELS: Dict[str, Dict[str, str]] = {
     "onednn_avx2": {"ONEDNN_MAX_CPU_ISA": "AVX2"},
     "mkl_avx2": {"MKL_ENABLE_INSTRUCTIONS": "AVX2"},
     "all_avx2": {"ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2", "MKL_ENABLE_INSTRUCTIONS": "AVX2"},
+    # one intra-op thread: another blocking of every parallel kernel, as on a machine with another
+    # core count; two such runs share 2 cores with less waste than one 2-thread run uses them
+    "threads1": {"OMP_NUM_THREADS": "1"},
+    "threads1_avx2": {"OMP_NUM_THREADS": "1", "ATEN_CPU_CAPABILITY": "avx2"},
 }
 LAUNCH = ("missing", "never", "all")
 
@@ -69,7 +73,9 @@ class SpreadConfig:
     probe: bool = cli.option(True, "compute every kernel path's first training step before training (seconds each)")
     probe_only: bool = cli.option(False, "only probe the kernel paths: print which of them change the numbers")
     copy_to: Optional[str] = cli.option(None, "also copy spread.md and spread.json to this folder")
+    note: str = cli.option("", "a line for the table's header (e.g. which commit or recipe the runs trained at)")
     fit_timeout_s: float = cli.option(3600.0, "a run that trains longer is killed and marked failed")
+    parallel: int = cli.option(1, "runs trained at once (2 on 2 cores with the threads1* kernel paths: one thread each)")
     overrides: List[str] = cli.option(help="extra fit overrides for every run (also: every argument after --)",
                                       default_factory=list)
     dry_run: bool = cli.option(False, "print the plan and the commands only")
@@ -82,6 +88,8 @@ def parse_args(argv: Sequence[str]) -> SpreadConfig:
         raise ConfigError(f"seeds={cfg.seeds}: one or more distinct non-negative integers, e.g. seeds=[0,1,2]")
     if not cfg.kernels or len(set(cfg.kernels)) != len(cfg.kernels):
         raise ConfigError(f"kernels={cfg.kernels}: one or more distinct kernel paths of {', '.join(KERNELS)}")
+    if cfg.parallel < 1:
+        raise ConfigError(f"parallel={cfg.parallel} must be >= 1")
     if not cfg.fit_timeout_s > 0:
         raise ConfigError(f"fit_timeout_s={cfg.fit_timeout_s} must be > 0")
     for o in cfg.overrides:
@@ -302,6 +310,8 @@ def render(cfg: SpreadConfig, runs: Sequence[Run], probe: Dict[str, dict], meta:
              f"- overrides: {' '.join(cfg.overrides) or '(none)'}; seeds {list(cfg.seeds)}; kernel paths "
              + ", ".join(f"`{k}` ({' '.join(f'{a}={b}' for a, b in KERNELS[k].items()) or 'no switch'})" for k in cfg.kernels),
              f"- evaluation: {meta['sim']}, {meta['trials']} held-out episodes per run (the same episodes for every run)"]
+    if cfg.note:
+        lines.append(f"- note: {cfg.note}")
     if probe:
         lines += ["", "First training step per kernel path (loss and gradient norm to every digit):", "",
                   "| kernel path | switches | ATen ISA | first-step loss | grad norm | changes the numbers |",
@@ -363,8 +373,13 @@ def _spread(cfg: SpreadConfig) -> int:
     if cfg.probe_only:
         return 0 if all("error" not in v for v in probe.values()) else 1
     try:
-        for r in runs:
-            if r in to_launch:
+        if cfg.parallel > 1 and len(to_launch) > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(cfg.parallel) as pool:  # each run is its own process group
+                list(pool.map(lambda r: train(cfg, r), to_launch))
+        else:
+            for r in to_launch:
                 train(cfg, r)
     except KeyboardInterrupt:
         print("affordvla.spread: interrupted", file=sys.stderr)
@@ -373,7 +388,7 @@ def _spread(cfg: SpreadConfig) -> int:
     meta = {"cpu": cpu_model(), "torch": torch.__version__, "threads": torch.get_num_threads(), "commit": git_commit(),
             "sim": sim, "trials": trials, "date": time.strftime("%Y-%m-%d %H:%M")}
     md = render(cfg, runs, probe, meta)
-    payload = {"experiment": cfg.experiment, "name": cfg.name, "overrides": list(cfg.overrides), **meta,
+    payload = {"experiment": cfg.experiment, "name": cfg.name, "overrides": list(cfg.overrides), "note": cfg.note, **meta,
                "probe": probe, "runs": [r.to_dict() for r in runs], "summary": summary(runs)}
     atomic_write_text(root / "spread.md", md)
     atomic_write_text(root / "spread.json", json.dumps(payload, indent=1))

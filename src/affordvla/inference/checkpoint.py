@@ -58,7 +58,15 @@ def policy_state(ckpt: dict[str, Any], weights: str = "ema") -> dict[str, torch.
         if unknown:
             raise CheckpointError(f"the checkpoint's {EMA_KEY} holds {len(unknown)} weight(s) its state_dict lacks, "
                                   f"e.g. {unknown[:3]}: the file was edited")
-        state.update({k: v.to(state[k].dtype) for k, v in avg.items()})
+        # tied weights (e.g. a tied LM head) are one parameter under two names: the average holds
+        # the first, and the alias must not bring the last step's copy back in when loaded after it
+        storage = {}
+        for k, v in state.items():
+            storage.setdefault((v.untyped_storage().data_ptr(), v.storage_offset(), tuple(v.shape)), []).append(k)
+        for k, v in avg.items():
+            t = state[k]
+            for alias in storage[(t.untyped_storage().data_ptr(), t.storage_offset(), tuple(t.shape))]:
+                state[alias] = v.to(t.dtype)
     return state
 
 
