@@ -177,3 +177,16 @@ def test_foreach_and_fused_adamw_match_the_loop(compose, flags):
     for n, p in loop.items():
         assert (p - fast[n]).abs().max().item() < 0.2 * lr, n
     assert not math.isnan(sum(float(p.sum()) for p in fast.values()))
+
+
+def test_compile_falls_back_to_eager_under_a_forced_aten_isa(compose, monkeypatch, caplog):
+    """ATEN_CPU_CAPABILITY forced below the CPU's ISA breaks inductor's CPU kernels in this torch
+    (measured: 'tuple args required', or transformers' image-token check failing): no compile then."""
+    from affordvla.training.compile import compile_parts, is_compiled
+
+    _, _, policy, _ = _synthetic_policy(compose)
+    monkeypatch.setenv("ATEN_CPU_CAPABILITY", "avx2")
+    with caplog.at_level("WARNING", logger="affordvla"):
+        assert compile_parts(policy, ["action_head"]) == []
+    assert not is_compiled(policy.action_head, "_velocity")
+    assert "ATEN_CPU_CAPABILITY=avx2" in caplog.text

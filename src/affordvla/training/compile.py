@@ -21,6 +21,9 @@ from __future__ import annotations
 
 from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 
+import logging
+import os
+
 import torch
 from torch import nn
 
@@ -38,12 +41,25 @@ PARTS: Dict[str, Callable[[nn.Module], List[Tuple[nn.Module, str]]]] = {
 assert tuple(PARTS) == COMPILE_PARTS, "affordvla.config.schema.COMPILE_PARTS names the parts PARTS builds"
 MODES = COMPILE_MODES
 _COMPILED = "_affordvla_compiled"
+log = logging.getLogger("affordvla")
+
+
+def _cpu_only(policy: nn.Module) -> bool:
+    return all(p.device.type == "cpu" for p in policy.parameters())
 
 
 def compile_parts(policy: nn.Module, parts: Sequence[str], mode: Optional[str] = None,
                   dynamic: Optional[bool] = None) -> List[str]:
     """Compile the ``forward`` of every module of ``parts`` in place; returns the compiled parts
     (a part the policy lacks, e.g. no affordance head, is skipped). Idempotent."""
+    forced = os.environ.get("ATEN_CPU_CAPABILITY")
+    if forced and torch.device("cpu").type == "cpu" and _cpu_only(policy):
+        # inductor's C++ kernels follow the CPU's own ISA, ATen's the forced one: with torch 2.13 the
+        # compiled training step then fails ("tuple args required") or computes garbage (transformers:
+        # "Image features and image tokens do not match, tokens: 0"); train eagerly instead
+        log.warning("trainer.compile=%s: not compiling, ATEN_CPU_CAPABILITY=%s is set (inductor's CPU kernels and "
+                    "ATen's forced ones do not mix in this torch); training runs eager", list(parts), forced)
+        return []
     bad = [p for p in parts if p not in PARTS]
     if bad:
         raise ValueError(f"trainer.compile: unknown part(s) {bad}; valid: {', '.join(PARTS)}")
