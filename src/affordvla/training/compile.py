@@ -39,7 +39,6 @@ PARTS: Dict[str, Callable[[nn.Module], List[Tuple[nn.Module, str]]]] = {
     "affordance_head": lambda p: [] if p.affordance_head is None else [(p.affordance_head, "forward")],
 }
 assert tuple(PARTS) == COMPILE_PARTS, "affordvla.config.schema.COMPILE_PARTS names the parts PARTS builds"
-MODES = COMPILE_MODES
 _COMPILED = "_affordvla_compiled"
 log = logging.getLogger("affordvla")
 
@@ -53,7 +52,7 @@ def compile_parts(policy: nn.Module, parts: Sequence[str], mode: Optional[str] =
     """Compile the ``forward`` of every module of ``parts`` in place; returns the compiled parts
     (a part the policy lacks, e.g. no affordance head, is skipped). Idempotent."""
     forced = os.environ.get("ATEN_CPU_CAPABILITY")
-    if forced and torch.device("cpu").type == "cpu" and _cpu_only(policy):
+    if forced and _cpu_only(policy):
         # inductor's C++ kernels follow the CPU's own ISA, ATen's the forced one: with torch 2.13 the
         # compiled training step then fails ("tuple args required") or computes garbage (transformers:
         # "Image features and image tokens do not match, tokens: 0"); train eagerly instead
@@ -63,8 +62,8 @@ def compile_parts(policy: nn.Module, parts: Sequence[str], mode: Optional[str] =
     bad = [p for p in parts if p not in PARTS]
     if bad:
         raise ValueError(f"trainer.compile: unknown part(s) {bad}; valid: {', '.join(PARTS)}")
-    if mode is not None and mode not in MODES:
-        raise ValueError(f"trainer.compile_mode={mode!r}; valid: {', '.join(MODES)} (or null: default)")
+    if mode is not None and mode not in COMPILE_MODES:
+        raise ValueError(f"trainer.compile_mode={mode!r}; valid: {', '.join(COMPILE_MODES)} (or null: default)")
     done = []
     for part in dict.fromkeys(parts):
         targets = PARTS[part](policy)
