@@ -29,7 +29,7 @@ from omegaconf import OmegaConf  # noqa: E402
 
 from affordvla.config.schema import DataConfig, DatasetSourceConfig  # noqa: E402
 from affordvla.data.lerobot import LeRobotReader  # noqa: E402
-from affordvla.data.lerobot_dataset import LeRobotChunkDataset  # noqa: E402
+from affordvla.data.lerobot.samples import LeRobotChunkDataset  # noqa: E402
 from affordvla.data.batch import collate_batch  # noqa: E402
 from affordvla.data.synthetic_lerobot import LIBERO_CAMERAS, write_synthetic_lerobot  # noqa: E402
 from affordvla.utils.io import atomic_write_text  # noqa: E402

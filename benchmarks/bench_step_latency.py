@@ -56,9 +56,9 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from affordvla.models.build import build_policy  # noqa: E402
-from affordvla.config.validate import validate  # noqa: E402
+from affordvla.training.checks import check_fit_config  # noqa: E402
 from affordvla.data.datamodule import build_datamodule  # noqa: E402
-from affordvla.training.fit import compose_config  # noqa: E402
+from affordvla.config.store import compose_config  # noqa: E402
 from affordvla.training.optim import build_optimizer  # noqa: E402
 from affordvla.training.module import joint_loss  # noqa: E402
 from affordvla.utils.io import atomic_write_text  # noqa: E402
@@ -156,7 +156,7 @@ class Variant:
 def compose(preset: str, variant: str, batch_size: int) -> tuple[list[str], Any, Any]:
     overrides = PRESETS[preset] + VARIANTS[variant] + [f"data.batch_size={batch_size}", "data.num_workers=0", "logger=none"]
     cfg = compose_config(overrides)
-    schedule = validate(cfg)  # ConfigError names the offending key
+    schedule = check_fit_config(cfg)  # ConfigError names the offending key
     return overrides, cfg, schedule
 
 

@@ -43,9 +43,9 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch  # noqa: E402
 
 from affordvla.models.build import build_policy  # noqa: E402
-from affordvla.config.validate import validate  # noqa: E402
+from affordvla.training.checks import check_fit_config  # noqa: E402
 from affordvla.data.datamodule import build_datamodule  # noqa: E402
-from affordvla.training.fit import compose_config  # noqa: E402
+from affordvla.config.store import compose_config  # noqa: E402
 from affordvla.training.compile import compile_parts, compile_seconds  # noqa: E402
 from affordvla.training.module import joint_loss  # noqa: E402
 from affordvla.training.optim import build_optimizer  # noqa: E402
@@ -73,11 +73,11 @@ class Variant:
     def __init__(self, name: str, overrides: list[str], dataset: Path, extra: list[str]):
         self.name = name
         cfg = compose_config(["experiment=quickstart", "record.enabled=false", f"data.sources.0.root={dataset}", *overrides, *extra])
-        self.schedule = validate(cfg)
+        self.schedule = check_fit_config(cfg)
         self.cfg = cfg
         t0 = time.perf_counter()
         self.dm = build_datamodule(cfg.data, cfg.action_head)
-        self.dm.validate()
+        self.dm.check_data()
         stats = self.dm.stats()
         self.setup_s = time.perf_counter() - t0
         torch.manual_seed(cfg.seed)

@@ -4,7 +4,7 @@
 The fast pass reads every parquet column and checks widths, NaN/inf, episodes and tasks, opens every
 mask PNG's header and indexes every video's packets (no decoding). The deep pass also decodes every
 video frame and reads every mask in full. Both are timed on the same dataset, one after the other,
-in this process (``DataModule.validate``, what ``python -m affordvla.validate`` and fit's start-up
+in this process (``DataModule.check_data``, what ``python -m affordvla.validate`` and fit's start-up
 run), and the per-frame cost is extrapolated to LIBERO's size (the four suites in LeRobot format:
 1,693 episodes, 273,465 frames x 2 views of 256x256): the fast pass by frames, the deep pass's
 decoding also by pixels (decoding cost grows with the frame area). Nothing is asserted.
@@ -32,12 +32,12 @@ LIBERO_FRAMES = 273_465  # the four LIBERO suites in LeRobot format (frames; eac
 
 def _time(cfg_overrides: list[str]) -> tuple[float, int, int]:
     from affordvla.data.datamodule import build_datamodule
-    from affordvla.training.fit import compose_config
+    from affordvla.config.store import compose_config
 
     cfg = compose_config(cfg_overrides)
     dm = build_datamodule(cfg.data, cfg.action_head)
     t0 = time.perf_counter()
-    dm.validate()
+    dm.check_data()
     wall = time.perf_counter() - t0
     reader = dm.readers[0]
     hw = reader.frame_hw(reader.camera_keys[0])

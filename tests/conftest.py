@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import time
+from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
@@ -62,7 +64,7 @@ def _no_distributed_env_leaks():
 
 @pytest.fixture
 def compose():
-    from affordvla.training.fit import compose_config
+    from affordvla.config.store import compose_config
 
     def _compose(*overrides: str, scale: bool = True):
         return compose_config([*(TEST_SCALE if scale else []), *overrides])
@@ -72,7 +74,7 @@ def compose():
 
 def require_sim_python():
     """The sim venv's python (``make sim-venv``); a missing one fails under CI and skips elsewhere."""
-    from affordvla.evaluation.workers import sim_python
+    from affordvla.simulation.workers import sim_python
 
     try:
         return sim_python()
@@ -82,11 +84,30 @@ def require_sim_python():
         pytest.skip(str(exc))
 
 
+def process_alive(pid: int) -> bool:
+    """A process that runs (or sleeps); a zombie whose parent is gone is dead, just not yet reaped."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state not in ("Z", "X")
+
+
+def processes_gone(*pids: int, within_s: float = 5.0) -> bool:
+    """Every one of ``pids`` dead within ``within_s``: SIGKILL is delivered, not awaited, and on a
+    loaded machine a killed process may take a moment to die."""
+    deadline = time.monotonic() + within_s
+    while any(map(process_alive, pids)) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return not any(map(process_alive, pids))
+
+
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tmp_path_factory):
     """A real checkpoint of the tiny full model (2 steps on synthetic data, 8-dim state, 7-dim
     action: the built-in task's spaces), shared by the serving and evaluation tests."""
-    from affordvla.training.fit import compose_config, run
+    from affordvla.config.store import compose_config
+    from affordvla.training.fit import run
 
     run_dir = tmp_path_factory.mktemp("tiny_run")
     cfg = compose_config([*TEST_SCALE, "experiment=synthetic_afford_vla", "trainer.max_steps=2",

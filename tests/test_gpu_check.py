@@ -43,13 +43,13 @@ def test_the_gpu_configurations_compose_validate_and_build_on_the_meta_device():
     full, at the paper's views, image size and chunk, checked without a GPU."""
     import gpu_check
 
-    from affordvla.config.validate import validate
+    from affordvla.training.checks import check_fit_config
     from affordvla.models.build import build_policy
 
     args = Namespace(smoke=False, device="meta")
     for variant, aff in (("baseline", False), ("full", True)):
         cfg = gpu_check.compose(args, variant)
-        validate(cfg, check_data_paths=False)
+        check_fit_config(cfg, check_data_paths=False)
         assert cfg.backbone.embedding_rows == 151936 and cfg.action_head.chunk_size == 8
         assert cfg.action_head.num_inference_steps == 4 and len(cfg.data.views) == 2
         with torch.device("meta"):

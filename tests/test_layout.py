@@ -94,12 +94,40 @@ def test_the_cycle_finder_finds_a_cycle():
     assert cycles({"a": {"b"}, "b": set()}) == []
 
 
+def test_rooms_import_downward():
+    """utils imports no other part of the package; the simulator side (sim venvs, worker pool) needs
+    only config and utils, and recording (data) reaches it directly, never through evaluation."""
+    graph = import_graph()
+
+    def rooms_imported_by(room: str) -> set[str]:
+        return {t.split(".")[1] if t.count(".") else t for m, ts in graph.items() if m.startswith(f"affordvla.{room}.")
+                or m == f"affordvla.{room}" for t in ts} - {room}
+
+    assert rooms_imported_by("utils") == set()
+    assert rooms_imported_by("simulation") <= {"config", "utils"}
+    assert "evaluation" not in rooms_imported_by("data")
+
+
+def test_config_is_a_leaf():
+    """affordvla.config (the schema, its options, the config's own checks, the store) imports nothing
+    of affordvla outside itself but affordvla.errors: every room reads configs, and reading one needs
+    no model, data or training code."""
+    graph = import_graph()
+
+    def in_config(name: str) -> bool:
+        return name == "affordvla.config" or name.startswith("affordvla.config.")
+
+    outside = {m: sorted(t for t in ts if not in_config(t) and t != "affordvla.errors")
+               for m, ts in graph.items() if in_config(m)}
+    assert not {m: ts for m, ts in outside.items() if ts}, outside
+
+
 def test_top_level_holds_only_commands_and_the_cli():
     top = {p.stem for p in PACKAGE.glob("*.py")}
     assert top == {"__init__", "cli", "errors", "registry", *cli.COMMANDS}, sorted(top)
     rooms = {p.name for p in PACKAGE.iterdir() if p.is_dir() and (p / "__init__.py").exists()}
     assert rooms == {"ablation", "config", "data", "evaluation", "inference", "models", "reporting", "segmenters",
-                     "training", "utils"}, sorted(rooms)
+                     "simulation", "training", "utils"}, sorted(rooms)
 
 
 def test_inference_never_imports_lightning(tiny_checkpoint, tmp_path):

@@ -39,7 +39,7 @@ def combinations() -> dict[str, list[str]]:
 
 
 def snapshot(out: Path) -> int:
-    from affordvla.training.fit import compose_config
+    from affordvla.config.store import compose_config
 
     out.mkdir(parents=True, exist_ok=True)
     n = 0

@@ -1,3 +1,2 @@
 # Masks from an external segmenter (batch key `mask_key`) condition the action head.
 source: external
-mask_key: external_masks

@@ -13,7 +13,6 @@ text_head_dim: 128
 mrope_section: [24, 20, 20]
 rope_theta: 5000000.0
 max_position_embeddings: 262144
-tie_word_embeddings: true
 # Qwen3-VL's vocabulary: a random-init build (dry runs, GPU benchmarks) counts its embedding
 embedding_rows: 151936
 vision_depth: 24
@@ -22,6 +21,3 @@ vision_intermediate_size: 4096
 vision_heads: 16
 num_position_embeddings: 2304
 deepstack_visual_indexes: [5, 11, 17]
-attn_implementation: sdpa
-image:
-  resize_to: [256, 256]

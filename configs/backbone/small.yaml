@@ -1,7 +1,5 @@
 # Random-init Qwen3-VL at a few million parameters, the paper's 256 px / 16x16 patch grid.
 preset: small
-pretrained_path: null
-allow_random_init: true
 tokenizer_vocab_size: 1024
 text_hidden_size: 256
 text_intermediate_size: 768
@@ -13,8 +11,5 @@ mrope_section: [8, 4, 4]
 vision_depth: 4
 vision_hidden_size: 128
 vision_intermediate_size: 512
-vision_heads: 4
 num_position_embeddings: 256
 deepstack_visual_indexes: [1, 3]
-image:
-  resize_to: [256, 256]

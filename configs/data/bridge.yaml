@@ -9,11 +9,5 @@ sources:
   - root: ${oc.env:AFFORDVLA_BRIDGE_ROOT,/data/bridge}
 modality:
   cameras: [observation.images.image_0, observation.images.image_1]   # primary, secondary third-person views
-  state: observation.state
-  action: action
 val_fraction: 0.01
 batch_size: 16
-normalization:
-  action: min_max
-  state: min_max
-  action_identity_dims: [-1]

@@ -3,17 +3,10 @@
 # `affordance_mask.primary` / `affordance_mask.wrist` (python -m affordvla.annotate).
 #   data.sources.0.root=/data/libero   (or env AFFORDVLA_LIBERO_ROOT)
 name: lerobot
-views: [primary, wrist]
 image_size: 224
 sources:
   - root: ${oc.env:AFFORDVLA_LIBERO_ROOT,???}
 modality:
   cameras: [observation.images.image, observation.images.wrist_image]   # primary, wrist
-  state: observation.state
-  action: action
 val_fraction: 0.02
 batch_size: 16
-normalization:
-  action: min_max
-  state: min_max
-  action_identity_dims: [-1]

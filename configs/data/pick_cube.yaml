@@ -8,20 +8,8 @@
 #   which is the project root under `make` (no resolver makes it project-root-relative);
 #   or data.sources.0.root=/abs/path
 name: lerobot
-views: [primary, wrist]
-image_size: 128
 sources:
   - root: ${oc.env:AFFORDVLA_PICK_CUBE_ROOT,data/pick_cube}
 modality:
   cameras: [observation.images.primary, observation.images.wrist]   # primary, wrist
-  state: observation.state
-  action: action
-  masks:
-    masks: affordance_mask
-    external_masks: affordance_mask
-val_fraction: 0.1
 batch_size: 16
-normalization:
-  action: min_max
-  state: min_max
-  action_identity_dims: [-1]

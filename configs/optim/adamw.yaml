@@ -1,8 +1,2 @@
-lr_vlm: 1.0e-5
-lr_action_head: 1.0e-4
-lr_rest: 2.5e-5
-min_lr: 1.0e-6
-betas: [0.9, 0.95]
-weight_decay: 1.0e-8
-warmup_steps: null
-warmup_ratio: 0.05
+# The paper's AdamW: the OptimConfig defaults (LR VLM 1e-5, action head 1e-4, rest 2.5e-5, cosine to
+# 1e-6 after a 5% warmup per stage, betas [0.9, 0.95], weight decay 1e-8).

@@ -3,7 +3,3 @@ lr_vlm: 3.0e-4
 lr_action_head: 1.0e-3
 lr_rest: 1.0e-3
 min_lr: 1.0e-5
-betas: [0.9, 0.95]
-weight_decay: 1.0e-8
-warmup_steps: null
-warmup_ratio: 0.05

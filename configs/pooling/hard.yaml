@@ -1,3 +1,2 @@
 # Hard region pooling: mean of patches with sigmoid(G) > threshold; no gradient to the mask.
 name: hard
-threshold: 0.5

@@ -1,4 +1,2 @@
 # Dense soft pooling: weights = sigmoid(G) / sum sigmoid(G) over all patches; differentiable.
 name: soft
-normalization: sigmoid
-tau: 1.0

@@ -1,5 +1,3 @@
 # Sparse top-k straight-through pooling (the paper's choice): hard top-k forward,
 # gradient through q = k * softmax(G / tau).
 name: topk_st
-k: 16
-tau: 1.0

@@ -1,6 +1,1 @@
-accelerator: cpu
-devices: 1
-precision: 32-true
-max_steps: 200
-log_every_n_steps: 5
-gradient_clip_val: 1.0
+# One CPU process in fp32: the TrainerConfig defaults (200 steps, logging every 5, gradient clip 1.0).

@@ -26,7 +26,7 @@ import json
 import sys
 import textwrap
 import typing
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any, Callable, Sequence
 
@@ -38,6 +38,7 @@ from omegaconf.errors import (
     ValidationError,
 )
 
+from affordvla.config.options import option  # noqa: F401 - re-exported: cli.option(...) in command schemas
 from affordvla.errors import ConfigError, InputError
 
 #: every ``python -m affordvla.<command>`` (each module has ``COMMAND`` or ``_command`` and ``main``;
@@ -46,18 +47,6 @@ COMMANDS = ("fit", "validate", "evaluate", "ablate", "spread", "sweep", "tables"
             "serve", "export", "consolidate")
 HELP_FLAGS = ("-h", "--help", "help")
 USAGE_EXIT = 2
-
-
-def option(default: Any = MISSING, help: str = "", *, choices: Sequence[str] | Callable[[], Sequence[str]] | None = None,
-           default_factory: Callable[[], Any] | None = None) -> Any:
-    """A schema field with its help line and, optionally, its valid choices (a sequence or a
-    callable returning one, for registries read late)."""
-    md: dict[str, Any] = {"help": help}
-    if choices is not None:
-        md["choices"] = choices
-    if default_factory is not None:
-        return field(default_factory=default_factory, metadata=md)
-    return field(default=default, metadata=md)
 
 
 # ============================================================================ schema walking

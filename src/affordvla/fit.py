@@ -1,8 +1,8 @@
 """``python -m affordvla.fit`` (console script ``affordvla-fit``): compose, validate, train.
 
-The command lives in :mod:`affordvla.training.fit`; ``--help`` lists its keys."""
+The command lives in :mod:`affordvla.training.command`, the run in :mod:`affordvla.training.fit`; ``--help`` lists its keys."""
 
-from affordvla.training.fit import COMMAND, main
+from affordvla.training.command import COMMAND, main
 
 __all__ = ["COMMAND", "main"]
 

@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import sys
 
-from affordvla.config.validate import validate
 from affordvla import cli
-from affordvla.training.fit import compose_config, fit_command
+from affordvla.config.store import compose_config
+from affordvla.training.checks import check_fit_config
+from affordvla.training.command import fit_command
 
 
 def check(overrides: list[str]) -> str:
@@ -23,9 +24,9 @@ def summary(cfg) -> str:
     """Validate a composed fit config and its data; returns the summary text."""
     from affordvla.data.datamodule import build_datamodule
 
-    schedule = validate(cfg)
+    schedule = check_fit_config(cfg)
     dm = build_datamodule(cfg.data, cfg.action_head)
-    dm.validate()
+    dm.check_data()
     lines = [f"config ok: experiment name {cfg.name!r}, schedule " + ", ".join(f"{s.name}[{s.start}:{s.end}]" for s in schedule.stages)]
     for reader, (train, val), rep in zip(getattr(dm, "readers", []), getattr(dm, "splits", []), getattr(dm, "reports", []) or []):
         lines.append(

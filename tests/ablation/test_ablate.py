@@ -219,7 +219,7 @@ def test_invalid_row_config_exits_2_before_any_run(tmp_path, capsys, monkeypatch
     """The composed config of every run to launch is validated first (one invalid row stops all)."""
     preset = tmp_path / "p.yaml"
     preset.write_text(FAST_PRESET.read_text() + "rows:\n  ablation_pooling_soft: [trainer.max_steps=0]\n")
-    monkeypatch.setattr(A, "_run_logged", lambda *a, **k: pytest.fail("launched a run"))
+    monkeypatch.setattr(A, "run_logged", lambda *a, **k: pytest.fail("launched a run"))
     assert A.main(["table=pooling", f"preset={preset}", f"runs_dir={tmp_path / 'runs'}"]) == 2
     err = capsys.readouterr().err
     assert "ablation_pooling_soft seed 0: invalid configuration" in err and "max_steps" in err
@@ -245,8 +245,8 @@ def test_dry_run_prints_the_fit_commands(tmp_path, capsys):
 def test_presets_produce_valid_configs_for_every_row_of_every_table(tmp_path, monkeypatch):
     """tiny and paper (with stand-in weights / dataset folders): every row composes and validates;
     affordance=none rows keep their one-stage schedule, two-stage rows get the paper's 4K warmup."""
-    from affordvla.config.validate import validate
-    from affordvla.training.fit import compose_config
+    from affordvla.training.checks import check_fit_config
+    from affordvla.config.store import compose_config
 
     (tmp_path / "w").mkdir()
     monkeypatch.setenv("AFFORDVLA_QWEN3VL_4B", str(tmp_path / "w"))
@@ -267,7 +267,7 @@ def test_presets_produce_valid_configs_for_every_row_of_every_table(tmp_path, mo
             cfg_args = A.parse_args([f"table={table}", f"preset={name}", f"runs_dir={tmp_path}", f"rows=[{exp}]"])
             for job in A.jobs_for(cfg_args):
                 cfg = compose_config(s.fit_command(job)[3:])
-                schedule = validate(cfg)
+                schedule = check_fit_config(cfg)
                 assert cfg.run_dir == str(job.run_dir) and cfg.name == job.experiment
                 if cfg.affordance.source == "none":
                     assert len(schedule.stages) == 1
@@ -306,7 +306,7 @@ def _fake_runs(monkeypatch, fail_rows=(), eval_successes=4):
                                                       "seeds": list(range(n))}))
         return 0, False, 0.1
 
-    monkeypatch.setattr(A, "_run_logged", fake)
+    monkeypatch.setattr(A, "run_logged", fake)
     monkeypatch.setattr(A, "check_configs", lambda *a, **k: None)
     return calls
 
@@ -421,7 +421,7 @@ def test_collecting_existing_runs_does_not_relaunch(fast_table, monkeypatch, cap
     assert rc == 0
     before = (runs / "pooling" / "table.md").read_text()
     ckpts = {p: p.stat().st_mtime_ns for p in (runs / "pooling").glob("*/seed0/checkpoints/last.ckpt")}
-    monkeypatch.setattr(A, "_run_logged", lambda *a, **k: pytest.fail("relaunched a finished run"))
+    monkeypatch.setattr(A, "run_logged", lambda *a, **k: pytest.fail("relaunched a finished run"))
     for launch in ("never", "missing"):
         assert A.main(["table=pooling", f"preset={FAST_PRESET}", "seeds=[0]", f"runs_dir={runs}", f"launch={launch}"]) == 0
         assert (runs / "pooling" / "table.md").read_text() == before
@@ -490,7 +490,7 @@ def test_cpu_preset_is_the_demo(compose):
     experiments/quickstart.yaml: its top-k ST row is the demo's configuration (bar the demo's report and
     progress bar) and every row composes and validates."""
     from affordvla.ablation.ablate import load_preset, preset_overrides
-    from affordvla.config.validate import validate
+    from affordvla.training.checks import check_fit_config
 
     demo = compose("experiment=quickstart", scale=False)
     preset = load_preset("cpu")
@@ -501,4 +501,4 @@ def test_cpu_preset_is_the_demo(compose):
     assert preset.trials == demo.callbacks.sim_eval.trials == 50 and preset.sim == demo.callbacks.sim_eval.sim
     assert [r.experiment for r in T.ABLATIONS["integration_cpu"].rows][-1] == "ablation_afford_vla"
     for r in T.ABLATIONS["integration_cpu"].rows:
-        validate(compose(f"experiment={r.experiment}", *preset_overrides(preset, r.experiment), scale=False))
+        check_fit_config(compose(f"experiment={r.experiment}", *preset_overrides(preset, r.experiment), scale=False))

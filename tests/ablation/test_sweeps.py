@@ -86,8 +86,8 @@ def test_every_sweep_run_composes_and_validates_with_the_preset(preset, paper_en
     Runs of one row differ only in seed=<k>: each row is composed and validated once (seed 0), and
     the last run of the last sweep (seed 2) too; every other run is checked to be the same
     overrides with its own seed."""
-    from affordvla.config.validate import validate
-    from affordvla.training.fit import compose_config
+    from affordvla.training.checks import check_fit_config
+    from affordvla.config.store import compose_config
 
     p = load_preset(preset)
     for table, path in SWEEP_FILES.items():
@@ -104,7 +104,7 @@ def test_every_sweep_run_composes_and_validates_with_the_preset(preset, paper_en
             if exp not in by_row:
                 by_row[exp] = generic
                 cfg = compose_config(overrides)
-                validate(cfg)
+                check_fit_config(cfg)
                 assert cfg.name == exp and cfg.seed == seed
                 assert cfg.run_dir == f"runs/ablate/{table}/{exp}/seed{seed}"  # the layout affordvla.ablate collects
                 assert cfg.logger.name == "wandb"  # the sweep file's; a preset selects only the scale (and row extras)
@@ -113,7 +113,7 @@ def test_every_sweep_run_composes_and_validates_with_the_preset(preset, paper_en
     params, argv = runs[-1]
     assert params["seed"] == 2
     cfg = compose_config(argv[4:])
-    validate(cfg)
+    check_fit_config(cfg)
     assert cfg.seed == 2
 
 

@@ -13,7 +13,7 @@ from omegaconf import OmegaConf
 from affordvla.config.schema import FitConfig
 from affordvla.config.store import experiment_files
 from affordvla.errors import ConfigError
-from affordvla.config.validate import validate
+from affordvla.training.checks import check_fit_config
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[2]
 def test_default_config_is_typed_and_valid(compose):
     cfg = compose(scale=False)
     assert OmegaConf.get_type(cfg) is FitConfig
-    schedule = validate(cfg)
+    schedule = check_fit_config(cfg)
     assert [s.name for s in schedule.stages] == ["affordance_warmup", "joint"]
     assert cfg.pooling.name == "topk_st" and cfg.affordance.source == "internal"
 
@@ -97,7 +97,7 @@ def test_unknown_key_inside_a_yaml_file_fails(tmp_path, monkeypatch):
     """A typo inside a group file (not only on the command line) is rejected by the schema."""
     import shutil
 
-    from affordvla.training.fit import compose_config
+    from affordvla.config.store import compose_config
 
     for sub in ("configs", "experiments", "ablations"):
         shutil.copytree(ROOT / sub, tmp_path / sub)
@@ -139,32 +139,32 @@ def test_cli_typo_experiment_exits_with_the_list():
 def test_inconsistent_combinations_fail_with_a_clear_message(compose, overrides, needle):
     cfg = compose(*overrides)
     with pytest.raises(ConfigError) as err:
-        validate(cfg)
+        check_fit_config(cfg)
     assert needle in str(err.value)
 
 
 def test_baseline_does_not_need_masks(compose):
     cfg = compose("experiment=ablation_no_affordance", "data.mask_keys=[]")
-    validate(cfg)  # no error: the true baseline uses no masks at all
+    check_fit_config(cfg)  # no error: the true baseline uses no masks at all
 
 
 def test_schedule_names_must_match_their_stages(compose):
     """A named schedule promises its stage shape; custom stages take their own name."""
     with pytest.raises(ConfigError, match=r"schedule.name='two_stage' promises stages pooling with \['gt', 'predicted'\]"):
-        validate(compose("schedule=two_stage", "schedule.stages=[{name: main, pool_with: predicted}]"))
+        check_fit_config(compose("schedule=two_stage", "schedule.stages=[{name: main, pool_with: predicted}]"))
     with pytest.raises(ConfigError, match="schedule.name='one_stage_gt'"):
-        validate(compose("schedule=one_stage_gt", "schedule.stages.0.pool_with=predicted"))
-    validate(compose("schedule.name=my_schedule", "schedule.stages=[{name: main, pool_with: predicted}]"))
+        check_fit_config(compose("schedule=one_stage_gt", "schedule.stages.0.pool_with=predicted"))
+    check_fit_config(compose("schedule.name=my_schedule", "schedule.stages=[{name: main, pool_with: predicted}]"))
 
 
 def test_pooling_without_effect_is_named_once(compose, caplog):
-    import affordvla.config.validate as V
+    import affordvla.training.checks as V
 
     V._WARNED.clear()
     with caplog.at_level("WARNING", logger="affordvla"):
         for _ in range(2):
-            validate(compose("affordance=none", "schedule=one_stage_pred", "pooling=soft"))
-        validate(compose("pooling=soft"))  # internal: the pooling matters, no warning
+            check_fit_config(compose("affordance=none", "schedule=one_stage_pred", "pooling=soft"))
+        check_fit_config(compose("pooling=soft"))  # internal: the pooling matters, no warning
     msgs = [r.getMessage() for r in caplog.records if "has no effect" in r.getMessage()]
     assert msgs == ["pooling=soft has no effect: affordance.source=none does not condition the action head on a "
                     "pooled mask (the pooling keys are carried in the config only)"], msgs

@@ -82,7 +82,7 @@ def test_dry_run_still_fails_on_a_real_config_error(compose, tmp_path):
 
 def test_every_gpu_scale_experiment_gets_a_dry_run():
     from affordvla.config.store import experiment_files
-    from affordvla.training.fit import compose_config
+    from affordvla.config.store import compose_config
     from tests.training.test_training import PAPER_SCALE
 
     assert PAPER_SCALE == set(PAPER)

@@ -323,13 +323,13 @@ def test_parse_args_types_and_help(capsys):
 def test_masks_load_through_the_lerobot_loader(dataset):
     """The training loader validates and reads what the annotator wrote."""
     from affordvla.config.schema import DatasetSourceConfig, ModalityConfig
-    from affordvla.data.lerobot_dataset import LeRobotChunkDataset, validate_source
+    from affordvla.data.lerobot.samples import LeRobotChunkDataset, check_source
 
     _run(dataset, "segmenter=color_prompt", "preset=libero")
     reader = LeRobotReader(dataset)
     source = DatasetSourceConfig(root=str(dataset))
     modality = ModalityConfig(cameras=list(CAMERAS.values()), masks={"external_masks": "affordance_mask"})
-    rep = validate_source(reader, source, modality, list(CAMERAS), ["external_masks"], action_dim=7, state_dim=8)
+    rep = check_source(reader, source, modality, list(CAMERAS), ["external_masks"], action_dim=7, state_dim=8)
     assert not rep.problems, [str(p) for p in rep.problems]
     data = LeRobotChunkDataset(reader, source, modality, list(CAMERAS), [0, 1], chunk_size=2, mask_keys=["external_masks"])
     expected = _expected_masks(dataset)

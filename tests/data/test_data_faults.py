@@ -38,7 +38,7 @@ def damaged(clean, tmp_path) -> Path:
 def _validate(compose, root: Path, *extra: str):
     cfg = compose(*lerobot_overrides(root), *extra)
     dm = build_datamodule(cfg.data, cfg.action_head)
-    dm.validate()
+    dm.check_data()
     return dm
 
 

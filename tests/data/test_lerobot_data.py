@@ -14,10 +14,10 @@ import torch
 from PIL import Image
 
 from affordvla.errors import ConfigError
-from affordvla.config.validate import validate
+from affordvla.training.checks import check_fit_config
 from affordvla.data.datamodule import build_datamodule
 from affordvla.data.lerobot import DatasetFormatError, LeRobotReader, LeRobotWriter, add_string_columns
-from affordvla.data.lerobot_dataset import split_episodes
+from affordvla.data.lerobot.samples import split_episodes
 from affordvla.data.synthetic_lerobot import LIBERO_CAMERAS as CAMERAS, write_synthetic_lerobot
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -49,9 +49,9 @@ def lerobot_overrides(*roots: Path, weights=None) -> list[str]:
 
 def test_chunks_stop_at_the_episode_end(compose, dataset):
     cfg = compose(*lerobot_overrides(dataset), "data.val_fraction=0")
-    validate(cfg)
+    check_fit_config(cfg)
     dm = build_datamodule(cfg.data, cfg.action_head)
-    dm.validate()
+    dm.check_data()
     train, _ = dm._datasets()
     ds = train[0]
     reader = LeRobotReader(dataset)
@@ -133,7 +133,7 @@ def _expect(compose, root: Path, needle: str, *extra: str):
     cfg = compose(*lerobot_overrides(root), *extra)
     dm = build_datamodule(cfg.data, cfg.action_head)
     with pytest.raises(DatasetFormatError) as err:
-        dm.validate()
+        dm.check_data()
     assert needle in str(err.value), str(err.value)
     return str(err.value)
 
@@ -172,7 +172,7 @@ def test_nan_state_is_reported_and_can_be_skipped(compose, tmp_path, caplog):
     cfg = compose(*lerobot_overrides(root), "data.skip_bad_frames=true", "data.val_fraction=0")
     dm = build_datamodule(cfg.data, cfg.action_head)
     with caplog.at_level(logging.WARNING, logger="affordvla.data"):
-        dm.validate()
+        dm.check_data()
     assert "skipping 1 bad frames" in caplog.text
     assert len(dm._datasets()[0][0]) == sum(LENGTHS) - 1
 
@@ -193,13 +193,13 @@ def test_unknown_camera_is_reported(compose, dataset):
 def test_config_level_checks(compose, dataset, tmp_path):
     cfg = compose("data=lerobot")
     with pytest.raises(ConfigError, match="needs data.sources"):
-        validate(cfg)
+        check_fit_config(cfg)
     cfg = compose(*lerobot_overrides(tmp_path / "nowhere"))
     with pytest.raises(ConfigError, match="is not a directory"):
-        validate(cfg)
+        check_fit_config(cfg)
     cfg = compose(*lerobot_overrides(dataset), "data.modality.cameras=[observation.images.image]")
     with pytest.raises(ConfigError, match="must list one camera feature key per view"):
-        validate(cfg)
+        check_fit_config(cfg)
 
 
 def test_validate_cli(dataset, tmp_path):
@@ -369,8 +369,8 @@ def test_memory_cache_keeps_skipped_frames_out(compose, tmp_path):
     over = [*lerobot_overrides(root), "data.skip_bad_frames=true", "data.val_fraction=0"]
     plain = build_datamodule(compose(*over).data, compose(*over).action_head)
     cached = build_datamodule(compose(*over, "data.cache=memory").data, compose(*over).action_head)
-    plain.validate()
-    cached.validate()
+    plain.check_data()
+    cached.check_data()
     p, c = plain._datasets()[0][0], cached._datasets()[0][0]
     assert len(c) == sum(LENGTHS) - 1 and 6 not in c.rows.tolist()
     _assert_items_equal(_all_items(p), _all_items(c))
@@ -378,4 +378,4 @@ def test_memory_cache_keeps_skipped_frames_out(compose, tmp_path):
 
 def test_cache_option_is_checked(compose, dataset):
     with pytest.raises(ConfigError, match="data.cache"):
-        validate(compose(*lerobot_overrides(dataset), "data.cache=disk"))
+        check_fit_config(compose(*lerobot_overrides(dataset), "data.cache=disk"))

@@ -72,7 +72,7 @@ def test_recorded_dataset_loads_with_masks_and_trains(recorded, compose, tmp_pat
                   "trainer.max_steps=2", "trainer.val_check_interval=2", "logger=none")
     assert list(cfg.data.modality.cameras) == ["observation.images.primary", "observation.images.wrist"]
     dm = build_datamodule(cfg.data, cfg.action_head)
-    dm.validate()
+    dm.check_data()
     train, val = dm._datasets()
     assert len(train[0]) > 0 and len(val[0]) > 0
     sample = train[0][len(train[0]) // 2]
@@ -124,18 +124,18 @@ def test_ensure_dataset_regenerates_a_mismatch_and_drops_failed_episodes(recorde
     (["codec=mpeg2"], "codec='mpeg2'"),
 ])
 def test_config_errors_exit_2_before_any_worker(args, message, tmp_path, monkeypatch, capsys):
-    import affordvla.evaluation.workers
+    import affordvla.simulation.workers
 
-    monkeypatch.setattr(affordvla.evaluation.workers, "WorkerPool", lambda *a, **k: pytest.fail("a worker pool was started"))
+    monkeypatch.setattr(affordvla.simulation.workers, "WorkerPool", lambda *a, **k: pytest.fail("a worker pool was started"))
     assert rec.main([f"out={tmp_path / 'ds'}", *args]) == 2
     assert message in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
 
 
 def test_existing_folder_of_other_data_is_never_replaced(tmp_path, monkeypatch, capsys):
-    import affordvla.evaluation.workers
+    import affordvla.simulation.workers
 
-    monkeypatch.setattr(affordvla.evaluation.workers, "WorkerPool", lambda *a, **k: pytest.fail("a worker pool was started"))
+    monkeypatch.setattr(affordvla.simulation.workers, "WorkerPool", lambda *a, **k: pytest.fail("a worker pool was started"))
     (tmp_path / "ds").mkdir()
     (tmp_path / "ds" / "notes.txt").write_text("mine")
     assert rec.main([f"out={tmp_path / 'ds'}", "overwrite=true"]) == 2

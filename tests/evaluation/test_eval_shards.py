@@ -8,7 +8,7 @@ import shutil
 import pytest
 
 from affordvla.errors import ConfigError as EvalConfigError
-from affordvla.evaluation.runner import compose_eval_config, main, validate
+from affordvla.evaluation.runner import compose_eval_config, main, check_eval_config
 from affordvla.evaluation.shards import parse_shard
 from tests.conftest import require_sim_python
 
@@ -22,7 +22,7 @@ def test_shard_spec_parsing():
         with pytest.raises(EvalConfigError, match="shard="):
             parse_shard(bad)
     with pytest.raises(EvalConfigError, match="shard="):
-        validate(compose_eval_config(["checkpoint=x", "shard=2/2"]))
+        check_eval_config(compose_eval_config(["checkpoint=x", "shard=2/2"]))
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from affordvla.evaluation.runner import compose_eval_config, main, validate
+from affordvla.evaluation.runner import compose_eval_config, main, check_eval_config
 from affordvla.evaluation.summary import markdown, summarise
 from affordvla.utils.stats import wilson_interval
 from tests.conftest import require_sim_python
@@ -91,10 +91,10 @@ def test_checkpoint_mismatch_is_caught(tiny_checkpoint):
     pcfg = checkpoint_config(read_checkpoint(tiny_checkpoint))
     cfg = compose_eval_config([f"checkpoint={tiny_checkpoint}", "protocol.execute_steps=99"])
     with pytest.raises(EvalConfigError, match="exceeds the policy's chunk_size"):
-        validate(cfg, pcfg)
+        check_eval_config(cfg, pcfg)
     cfg = compose_eval_config([f"checkpoint={tiny_checkpoint}", "protocol.views.top=primary"])
     with pytest.raises(EvalConfigError, match="uses views"):
-        validate(cfg, pcfg)
+        check_eval_config(cfg, pcfg)
 
 
 def test_evaluate_a_checkpoint_end_to_end(tiny_checkpoint, tmp_path, capsys, monkeypatch):
@@ -136,7 +136,7 @@ def _pool_run(tmp_path, tiny_checkpoint, action, **pool_kw):
     """Run 3 eval episodes in one worker; `action(pid)` is applied to the worker once its first
     episode has finished."""
     from affordvla.inference.server import server_from_checkpoint
-    from affordvla.evaluation.workers import EpisodeJob, WorkerPool
+    from affordvla.simulation.workers import EpisodeJob, WorkerPool
 
     python = require_sim_python()
     out = tmp_path / "pool"
@@ -187,7 +187,8 @@ def test_hard_pooling_rollouts_with_varying_selection_sizes(tmp_path_factory):
     require_sim_python()
     import torch
 
-    from affordvla.training.fit import compose_config, run
+    from affordvla.config.store import compose_config
+    from affordvla.training.fit import run
     from tests.conftest import TEST_SCALE
 
     run_dir = tmp_path_factory.mktemp("hard_run")

@@ -13,14 +13,14 @@ import pytest
 
 from affordvla.errors import ConfigError as EvalConfigError
 from affordvla.evaluation.benchmarks import benchmark_for
-from affordvla.evaluation.runner import compose_eval_config, main, validate
+from affordvla.evaluation.runner import compose_eval_config, main, check_eval_config
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 
 
 def require_libero_python():
     """The LIBERO venv's python; a missing one fails under CI and skips elsewhere."""
-    from affordvla.evaluation.workers import sim_python
+    from affordvla.simulation.workers import sim_python
 
     try:
         return sim_python("libero")
@@ -31,7 +31,7 @@ def require_libero_python():
 
 
 def _in_libero_venv(code: str, timeout: float = 240) -> str:
-    from affordvla.evaluation.workers import sim_env
+    from affordvla.simulation.workers import sim_env
 
     proc = subprocess.run([str(require_libero_python()), "-c", textwrap.dedent(code)], env=sim_env(),
                           capture_output=True, text=True, timeout=timeout)
@@ -42,7 +42,7 @@ def _in_libero_venv(code: str, timeout: float = 240) -> str:
 # ---- no simulator needed ------------------------------------------------------------------------
 def test_protocol_config_and_suite_plan():
     cfg = compose_eval_config(["checkpoint=x", "sim=libero"])
-    validate(cfg)
+    check_eval_config(cfg)
     p = cfg.protocol
     assert (cfg.venv, cfg.trials, p.wait_steps, p.execute_steps, p.rotate_180, p.gripper) == \
         ("libero", 50, 10, 8, True, "binarize_01")
@@ -64,7 +64,7 @@ def test_protocol_config_and_suite_plan():
 ])
 def test_libero_config_errors(args, needle):
     with pytest.raises(EvalConfigError, match=needle.replace("(", r"\(").replace("[", r"\[")):
-        validate(compose_eval_config(["checkpoint=x", "sim=libero", *args]))  # a bad choice fails at composition
+        check_eval_config(compose_eval_config(["checkpoint=x", "sim=libero", *args]))  # a bad choice fails at composition
 
 
 def test_gripper_mapping_and_resize():
@@ -84,7 +84,7 @@ def test_worker_resize_matches_the_training_loader():
     bilinear: the same image within one intensity level."""
     import torch
 
-    from affordvla.data.lerobot_dataset import _resize as loader_resize
+    from affordvla.data.lerobot.samples import _resize as loader_resize
     from affordvla_sim.worker import _resize
 
     yy, xx = np.mgrid[0:256, 0:256]
@@ -95,7 +95,7 @@ def test_worker_resize_matches_the_training_loader():
 
 
 def test_missing_libero_venv_is_a_clear_error(tmp_path, monkeypatch, capsys):
-    from affordvla.evaluation.workers import sim_python
+    from affordvla.simulation.workers import sim_python
 
     monkeypatch.setenv("AFFORDVLA_LIBERO_PYTHON", str(tmp_path / "no-venv" / "bin" / "python"))
     with pytest.raises(FileNotFoundError, match="bash tools/setup_libero_venv.sh"):

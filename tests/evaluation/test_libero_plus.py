@@ -11,7 +11,7 @@ import pytest
 
 from affordvla.errors import ConfigError as EvalConfigError
 from affordvla.evaluation.benchmarks.libero_plus import select_plus_tasks
-from affordvla.evaluation.runner import compose_eval_config, main, validate
+from affordvla.evaluation.runner import compose_eval_config, main, check_eval_config
 from affordvla_sim.tasks.libero_plus import (ASSETS_FIX, CATEGORIES, base_name, category_key, classify,
                                              libero_language, load_classification)
 from tests.evaluation.test_libero import require_libero_python
@@ -77,26 +77,26 @@ def test_selection_is_round_robin_over_suites():
 def test_libero_plus_config_errors(args, needle):
     cfg = compose_eval_config(["checkpoint=x", "sim=libero_plus", *args])
     with pytest.raises(EvalConfigError, match=needle.replace("[", r"\[")):
-        validate(cfg)
+        check_eval_config(cfg)
 
 
 def test_protocol_is_liberos_per_suite():
     plus = compose_eval_config(["checkpoint=x", "sim=libero_plus"])
     lib = compose_eval_config(["checkpoint=x", "sim=libero"])
-    validate(plus)
+    check_eval_config(plus)
     assert plus.trials == 1 and plus.venv == "libero" and plus.categories == "all"
     for k in ("wait_steps", "execute_steps", "rotate_180", "image_size", "gripper", "views"):
         assert plus.protocol[k] == lib.protocol[k], k
     assert {k: v for k, v in lib.protocol.max_steps_per_suite.items() if k != "libero_90"} == dict(plus.protocol.max_steps_per_suite)
     with pytest.raises(EvalConfigError, match="for sim=libero_plus"):
-        validate(compose_eval_config(["checkpoint=x", "sim=libero", "categories=[camera]"]))
+        check_eval_config(compose_eval_config(["checkpoint=x", "sim=libero", "categories=[camera]"]))
 
 
 # ---- in the LIBERO venv -------------------------------------------------------------------------
 def test_builtin_rules_cover_the_package_and_a_file_wins(tmp_path):
     """Every one of the 10,030 tasks gets exactly one category; a task_classification.json (here
     written from the rules, one task changed) takes precedence and is recorded as the source."""
-    from affordvla.evaluation.workers import sim_env
+    from affordvla.simulation.workers import sim_env
 
     python = require_libero_python()
     code = textwrap.dedent(f"""

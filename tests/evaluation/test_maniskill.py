@@ -39,7 +39,7 @@ def require_maniskill_python() -> Path:
 
 
 def _env(**extra: str) -> dict[str, str]:
-    from affordvla.evaluation.workers import sim_env
+    from affordvla.simulation.workers import sim_env
 
     env = sim_env()
     env.update(extra)
@@ -85,16 +85,16 @@ def test_bridge_plan_specs_and_registry_need_no_maniskill():
 
 def test_sim_configs_route_to_the_maniskill_venv(tiny_checkpoint):
     from affordvla.inference.checkpoint import checkpoint_config, read_checkpoint
-    from affordvla.evaluation.runner import compose_eval_config, validate
+    from affordvla.evaluation.runner import compose_eval_config, check_eval_config
 
     cfg = compose_eval_config(["checkpoint=x", "sim=simpler_bridge"])
-    validate(cfg)
+    check_eval_config(cfg)
     p = cfg.protocol
     assert (cfg.task, cfg.venv, cfg.trials, p.wait_steps, p.execute_steps, p.gripper) == \
         ("simpler_bridge", "maniskill", 24, 0, 4, "none")
     assert dict(p.views) == {"primary": "3rd_view_camera"} and list(cfg.spec.tasks) == list(BRIDGE_TASKS)
     cfg = compose_eval_config([f"checkpoint={tiny_checkpoint}", "sim=maniskill_pickcube"])
-    validate(cfg, checkpoint_config(read_checkpoint(tiny_checkpoint)))  # views, state/action dims match
+    check_eval_config(cfg, checkpoint_config(read_checkpoint(tiny_checkpoint)))  # views, state/action dims match
     assert cfg.venv == "maniskill" and dict(cfg.protocol.views) == {"primary": "base_camera", "wrist": "hand_camera"}
 
 

@@ -19,7 +19,7 @@ def _sim_python():
 
 def run_sim(code: str, timeout: float = 180.0) -> dict:
     """Run ``code`` in the sim venv (the workers' environment); returns the JSON of its last stdout line."""
-    from affordvla.evaluation.workers import sim_env
+    from affordvla.simulation.workers import sim_env
 
     proc = subprocess.run([str(_sim_python()), "-c", textwrap.dedent(code)], env=sim_env(), capture_output=True,
                           text=True, timeout=timeout)

@@ -7,7 +7,7 @@ import inspect
 import pytest
 
 from affordvla.evaluation.benchmarks import BENCHMARKS, PLAN_KEYS, Benchmark, benchmark_for
-from affordvla.evaluation.runner import compose_eval_config, sim_presets, validate
+from affordvla.evaluation.runner import compose_eval_config, sim_presets, check_eval_config
 from affordvla.errors import ConfigError
 from affordvla_sim.protocol import EXPERT_METHODS, TASK_METHODS
 from affordvla_sim.tasks import TASKS, task_names
@@ -61,12 +61,12 @@ def test_each_benchmark_is_a_registered_task_and_names_its_keys():
 def test_single_task_sims_refuse_a_benchmarks_plan_keys_naming_its_owner(key, value):
     cfg = compose_eval_config(["checkpoint=x", "sim=pick_cube", f"{key}={value}"])
     with pytest.raises(ConfigError, match=f"{key}=.*sim=libero.*'pick_cube' has none"):
-        validate(cfg)
+        check_eval_config(cfg)
 
 
 def test_libero_refuses_libero_plus_keys_and_the_plans_name_their_runs():
     with pytest.raises(ConfigError, match="categories=.*sim=libero_plus"):
-        validate(compose_eval_config(["checkpoint=x", "sim=libero", "categories=[camera]"]))
+        check_eval_config(compose_eval_config(["checkpoint=x", "sim=libero", "categories=[camera]"]))
     libero = compose_eval_config(["checkpoint=x", "sim=libero", "suite=[libero_goal,libero_10]"])
     b = benchmark_for("libero")
     assert b.run_name(libero, b.plan(libero)) == "libero-goal+10"

@@ -68,13 +68,13 @@ def test_deepspeed_zero2_one_gpu_nccl_bf16(tmp_path):
 
 
 def _tiny_policy():
-    from affordvla.config.validate import validate
+    from affordvla.training.checks import check_fit_config
     from affordvla.data.datamodule import build_datamodule
     from affordvla.models.build import build_policy
-    from affordvla.training.fit import compose_config
+    from affordvla.config.store import compose_config
 
     cfg = compose_config([*TEST_SCALE, "experiment=synthetic_afford_vla"])
-    validate(cfg)
+    check_fit_config(cfg)
     dm = build_datamodule(cfg.data, cfg.action_head)
     torch.manual_seed(0)
     policy = build_policy(cfg, dm.stats())

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from affordvla.config.schema import ActionHeadConfig
 from affordvla.models.action_head import FlowMatchingActionHead
 
 B, L, COND_DIM, STATE_DIM, H, D = 4, 6, 24, 5, 4, 3
@@ -19,9 +20,9 @@ def _single_thread():
     torch.set_num_threads(prev)
 
 
-def make_head(**overrides) -> FlowMatchingActionHead:
-    kwargs = dict(
-        cond_dim=COND_DIM,
+def make_head(cond_dim: int = COND_DIM, **overrides) -> FlowMatchingActionHead:
+    """A small head; ``overrides``: ActionHeadConfig fields."""
+    fields = dict(
         state_dim=STATE_DIM,
         action_dim=D,
         chunk_size=H,
@@ -33,8 +34,8 @@ def make_head(**overrides) -> FlowMatchingActionHead:
         num_inference_steps=4,
         repeated_diffusion_steps=1,
     )
-    kwargs.update(overrides)
-    return FlowMatchingActionHead(**kwargs)
+    fields.update(overrides)
+    return FlowMatchingActionHead(ActionHeadConfig(**fields), cond_dim=cond_dim)
 
 
 def perturb(head: torch.nn.Module, seed: int = 0, std: float = 0.1) -> None:
@@ -302,7 +303,7 @@ def test_bad_inputs_raise():
 
 def test_defaults_construct_and_run_small_batch():
     """Default (paper-size) hyper-parameters build; one velocity call on a tiny batch."""
-    head = FlowMatchingActionHead(cond_dim=COND_DIM, state_dim=STATE_DIM, action_dim=D, chunk_size=H, num_layers=2)
+    head = FlowMatchingActionHead(ActionHeadConfig(state_dim=STATE_DIM, action_dim=D, chunk_size=H, num_layers=2), cond_dim=COND_DIM)
     cond, cond_mask, state, _ = make_batch(batch=1)
     with torch.no_grad():
         v = head.velocity(torch.randn(1, H, D), torch.rand(1), cond, cond_mask, state)

@@ -6,12 +6,13 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from affordvla.config.schema import AffordanceHeadConfig
 from affordvla.models.affordance_head import TwoWayAffordanceDecoder, sincos_2d_position_embedding
 
 
 def _tiny_decoder(query_dim: int = 12, patch_dim: int = 10) -> TwoWayAffordanceDecoder:
     return TwoWayAffordanceDecoder(
-        query_dim=query_dim, patch_dim=patch_dim, dim=32, num_layers=2, num_heads=2, mlp_dim=64
+        AffordanceHeadConfig(dim=32, num_layers=2, num_heads=2, mlp_dim=64), query_dim=query_dim, patch_dim=patch_dim
     )
 
 

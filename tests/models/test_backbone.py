@@ -7,7 +7,7 @@ import torch
 from omegaconf import OmegaConf
 
 from affordvla.models.build import build_backbone
-from affordvla.training.fit import compose_config
+from affordvla.config.store import compose_config
 from affordvla.models.backbone import Qwen3VLBackbone, build_qwen3vl_config
 from affordvla.models.tokenizer import AFF_TOKEN, IMAGE_PAD, build_offline_tokenizer, special_token_ids
 from affordvla.models.vision_input import (

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from affordvla.models.build import build_backbone
-from affordvla.training.fit import compose_config
+from affordvla.config.store import compose_config
 from affordvla.models.fused_vision import fuse_vision_encoder, is_fused
 
 

@@ -6,14 +6,14 @@ import pytest
 import torch
 
 from affordvla.models.build import build_policy
-from affordvla.config.validate import validate
+from affordvla.training.checks import check_fit_config
 from affordvla.data.datamodule import build_datamodule
 from affordvla.data.normalize import KeyNormalizer
 
 
 def _policy_and_batch(compose, *overrides):
     cfg = compose(*overrides)
-    validate(cfg)
+    check_fit_config(cfg)
     dm = build_datamodule(cfg.data, cfg.action_head)
     return build_policy(cfg, dm.stats()), next(iter(dm.val_dataloader())), cfg
 
@@ -142,5 +142,5 @@ def test_training_bf16_vlm_weights_is_rejected(compose):
     from affordvla.errors import ConfigError
 
     with pytest.raises(ConfigError, match="no fp32 master copy"):
-        validate(compose("backbone.dtype=bfloat16"))
-    validate(compose("backbone.dtype=bfloat16", "backbone.lora.enabled=true"))  # LoRA adapters: allowed
+        check_fit_config(compose("backbone.dtype=bfloat16"))
+    check_fit_config(compose("backbone.dtype=bfloat16", "backbone.lora.enabled=true"))  # LoRA adapters: allowed

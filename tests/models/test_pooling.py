@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 import torch
 
+from affordvla.config.schema import PoolingConfig
 from affordvla.models.pooling import (
     POOLING,
     AffordanceEmbedder,
@@ -39,7 +42,7 @@ def test_topk_st_gradient_matches_analytic(tau: float) -> None:
     features = torch.randn(b, n, c, generator=g, dtype=torch.float64, requires_grad=True)
     logits = torch.randn(b, n, generator=g, dtype=torch.float64, requires_grad=True)
     w = torch.randn(b, c, generator=g, dtype=torch.float64)
-    pool = TopKStraightThroughPooling(k=k, tau=tau).train()
+    pool = TopKStraightThroughPooling(PoolingConfig(k=k, tau=tau)).train()
     out = pool(features, logits)
     (out.pooled * w).sum().backward()
     expected = _analytic_topk_st_grad(logits.detach(), features.detach(), w, tau)
@@ -57,7 +60,7 @@ def test_topk_forward_is_hard_topk_mean(train: bool) -> None:
     b, n, c, k = 4, 16, 6, 3
     features = torch.randn(b, n, c, generator=g)
     logits = torch.randn(b, n, generator=g, requires_grad=True)
-    pool = TopKStraightThroughPooling(k=k).train(train)
+    pool = TopKStraightThroughPooling(PoolingConfig(k=k)).train(train)
     out = pool(features, logits)
     assert isinstance(out, PoolingOutput)
     ref = _topk_mean_reference(features, logits.detach(), k)
@@ -77,7 +80,7 @@ def test_hard_pooling_blocks_logit_gradient() -> None:
     b, n, c = 2, 12, 5
     features = torch.randn(b, n, c, generator=g, requires_grad=True)
     logits = torch.randn(b, n, generator=g, requires_grad=True)
-    pool = HardRegionPooling(threshold=0.5)
+    pool = HardRegionPooling(PoolingConfig(name="hard", threshold=0.5))
     assert pool.differentiable is False
     out = pool(features, logits)
     out.pooled.sum().backward()
@@ -97,7 +100,7 @@ def test_soft_pooling_differentiable(normalization: str) -> None:
     b, n, c = 2, 10, 4
     features = torch.randn(b, n, c, generator=g, requires_grad=True)
     logits = torch.randn(b, n, generator=g, requires_grad=True)
-    pool = DenseSoftPooling(normalization=normalization, tau=0.7)
+    pool = DenseSoftPooling(PoolingConfig(name="soft", normalization=normalization, tau=0.7))
     assert pool.differentiable is True
     out = pool(features, logits)
     assert torch.allclose(out.weights.sum(-1), torch.ones(b), atol=1e-6)
@@ -115,8 +118,8 @@ def test_soft_pooling_differentiable(normalization: str) -> None:
 
 
 def test_soft_unknown_normalization() -> None:
-    with pytest.raises(ValueError, match="sigmoid.*softmax"):
-        DenseSoftPooling(normalization="relu")
+    with pytest.raises(ValueError, match="pooling.normalization='relu'.*sigmoid, softmax"):
+        build_pooling(PoolingConfig(name="soft", normalization="relu"))
 
 
 # 5. empty selections: uniform mean fallback, empty flag, no NaN, finite gradient
@@ -126,9 +129,9 @@ def test_empty_selection_falls_back_to_uniform_mean() -> None:
     for make in ("hard", "mask"):
         features = torch.randn(b, n, c, generator=g, requires_grad=True)
         if make == "hard":
-            out = HardRegionPooling()(features, torch.full((b, n), -1e4, requires_grad=True))
+            out = HardRegionPooling(PoolingConfig(name="hard"))(features, torch.full((b, n), -1e4, requires_grad=True))
         else:
-            out = TopKStraightThroughPooling(k=2).pool_mask(features, torch.zeros(b, n))
+            out = TopKStraightThroughPooling(PoolingConfig(k=2)).pool_mask(features, torch.zeros(b, n))
         assert out.empty.dtype == torch.bool and out.empty.all()
         assert not torch.isnan(out.pooled).any()
         assert torch.allclose(out.pooled, features.detach().mean(1), atol=1e-6)
@@ -141,7 +144,7 @@ def test_empty_selection_falls_back_to_uniform_mean() -> None:
 def test_empty_flag_is_per_row() -> None:
     features = torch.randn(2, 4, 3)
     mask = torch.tensor([[0.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]])
-    out = HardRegionPooling().pool_mask(features, mask)
+    out = HardRegionPooling(PoolingConfig(name="hard")).pool_mask(features, mask)
     assert out.empty.tolist() == [True, False]
     assert torch.allclose(out.pooled[1], features[1, 0])
 
@@ -156,7 +159,7 @@ def test_pool_mask_region_mean(name: str) -> None:
     mask[:, 0] = 0.5  # boundary value is inside the region
     mask[:, 1] = 0.4999
     mask.requires_grad_(True)
-    out = build_pooling(name).pool_mask(features, mask)
+    out = build_pooling(PoolingConfig(name=name)).pool_mask(features, mask)
     sel = mask.detach() >= 0.5
     ref = torch.stack([features.detach()[i][sel[i]].mean(0) for i in range(b)])
     assert torch.allclose(out.pooled, ref, atol=1e-6)
@@ -169,16 +172,16 @@ def test_pool_mask_region_mean(name: str) -> None:
 def test_pool_mask_accepts_grid_shape() -> None:
     features = torch.randn(2, 12, 4)
     mask = torch.rand(2, 3, 4)
-    flat = HardRegionPooling().pool_mask(features, mask.flatten(1))
-    grid = HardRegionPooling().pool_mask(features, mask)
+    flat = HardRegionPooling(PoolingConfig(name="hard")).pool_mask(features, mask.flatten(1))
+    grid = HardRegionPooling(PoolingConfig(name="hard")).pool_mask(features, mask)
     assert torch.equal(flat.pooled, grid.pooled)
     with pytest.raises(ValueError, match="mask"):
-        HardRegionPooling().pool_mask(features, torch.rand(2, 11))
+        HardRegionPooling(PoolingConfig(name="hard")).pool_mask(features, torch.rand(2, 11))
 
 
 # 7. errors, registry, bf16 surrogate precision
 def test_topk_k_larger_than_n_raises() -> None:
-    pool = TopKStraightThroughPooling(k=10)
+    pool = TopKStraightThroughPooling(PoolingConfig(k=10))
     with pytest.raises(ValueError, match=r"k=10.*N=6"):
         pool(torch.randn(1, 6, 3), torch.randn(1, 6))
 
@@ -186,16 +189,21 @@ def test_topk_k_larger_than_n_raises() -> None:
 def test_registry_and_build() -> None:
     assert {"hard", "soft", "topk_st"} <= set(POOLING.names())
     with pytest.raises(KeyError) as info:
-        build_pooling("nope")
+        build_pooling(PoolingConfig(name="nope"))
     for name in ("hard", "soft", "topk_st"):
         assert name in str(info.value)
-    with pytest.raises(TypeError, match="topk_st"):
-        build_pooling("topk_st", threshold=0.3)
-    pool = build_pooling("topk_st", k=4, tau=0.5)
+    pool = build_pooling(PoolingConfig(name="topk_st", k=4, tau=0.5, threshold=0.3))  # each reads its own keys
     assert isinstance(pool, TopKStraightThroughPooling) and isinstance(pool, MaskPooling)
     assert (pool.k, pool.tau) == (4, 0.5)
-    assert isinstance(build_pooling("soft", normalization="softmax"), DenseSoftPooling)
-    assert isinstance(build_pooling("hard", threshold=0.7), HardRegionPooling)
+    soft = build_pooling(PoolingConfig(name="soft", normalization="softmax"))
+    assert isinstance(soft, DenseSoftPooling) and soft.normalization == "softmax"
+    hard = build_pooling(PoolingConfig(name="hard", threshold=0.7))
+    assert isinstance(hard, HardRegionPooling) and hard.threshold == 0.7
+    # the section is checked once, naming the key (affordvla.config.checks.check_pooling)
+    for bad, needle in ((dict(name="hard", threshold=1.5), "pooling.threshold=1.5"), (dict(k=0), "pooling.k=0"),
+                        (dict(tau=0.0), "pooling.tau=0.0"), (dict(position_frequencies=-1), "pooling.position_frequencies=-1")):
+        with pytest.raises(ValueError, match=re.escape(needle)):
+            build_pooling(PoolingConfig(**bad))
 
 
 def test_topk_bf16_logits_fp32_accurate_surrogate() -> None:
@@ -204,7 +212,7 @@ def test_topk_bf16_logits_fp32_accurate_surrogate() -> None:
     features = torch.randn(b, n, c, generator=g)
     logits_bf16 = (3 * torch.randn(b, n, generator=g)).to(torch.bfloat16).requires_grad_(True)
     w = torch.randn(b, c, generator=g)
-    pool = TopKStraightThroughPooling(k=k, tau=tau).train()
+    pool = TopKStraightThroughPooling(PoolingConfig(k=k, tau=tau)).train()
     out = pool(features, logits_bf16)
     assert out.pooled.dtype == torch.float32
     (out.pooled * w).sum().backward()
@@ -221,7 +229,7 @@ def test_topk_bf16_logits_fp32_accurate_surrogate() -> None:
 def test_affordance_embedder() -> None:
     torch.manual_seed(7)
     b, n, vis, llm = 2, 16, 8, 12
-    emb = AffordanceEmbedder(pooling=build_pooling("topk_st", k=4), vis_dim=vis, llm_dim=llm)
+    emb = AffordanceEmbedder(PoolingConfig(k=4), vis_dim=vis, llm_dim=llm)
     features = torch.randn(b, n, vis)
     logits = torch.randn(b, 4, 4, requires_grad=True)  # [B, gh, gw] is accepted
     r, out = emb.from_logits(features, logits)
@@ -238,7 +246,7 @@ def test_pool_mask_small_object_uses_its_best_covered_patch() -> None:
     """A mask that covers no patch by half selects the best-covered patch(es), not the whole image."""
     features = torch.randn(2, 6, 3)
     mask = torch.tensor([[0.0, 0.3, 0.1, 0.3, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
-    out = HardRegionPooling().pool_mask(features, mask)
+    out = HardRegionPooling(PoolingConfig(name="hard")).pool_mask(features, mask)
     assert torch.allclose(out.pooled[0], features[0, [1, 3]].mean(0))
     assert out.empty.tolist() == [False, True]
     assert torch.allclose(out.pooled[1], features[1].mean(0))
@@ -247,11 +255,8 @@ def test_pool_mask_small_object_uses_its_best_covered_patch() -> None:
 def test_position_features_encode_where_the_selection_lies() -> None:
     """position_frequencies > 0: identical pooled content at different places gives different
     embeddings, equal to W_aff(pooled ++ Fourier(centroid)); 0 is the paper's embedder."""
-    from affordvla.models.pooling import AffordanceEmbedder, build_pooling
-
     torch.manual_seed(0)
-    emb = AffordanceEmbedder(pooling=build_pooling("topk_st", k=1), vis_dim=4, llm_dim=6, grid=(2, 3),
-                             position_frequencies=2)
+    emb = AffordanceEmbedder(PoolingConfig(k=1, position_frequencies=2), vis_dim=4, llm_dim=6, grid=(2, 3))
     assert emb.w_aff.in_features == 4 + 8
     feats = torch.ones(2, 6, 4)  # every patch has the same content
     logits = torch.full((2, 6), -5.0)
@@ -263,23 +268,21 @@ def test_position_features_encode_where_the_selection_lies() -> None:
     ang = centre[:, None] * torch.tensor([1.0, 2.0]) * torch.pi
     expected = emb.w_aff(torch.cat([torch.ones(4), torch.cat([ang.sin(), ang.cos()], -1).flatten()]))
     torch.testing.assert_close(r[0], expected)
-    plain = AffordanceEmbedder(pooling=build_pooling("topk_st", k=1), vis_dim=4, llm_dim=6)
+    plain = AffordanceEmbedder(PoolingConfig(k=1), vis_dim=4, llm_dim=6)
     r0, _ = plain.from_logits(feats, logits)
     torch.testing.assert_close(r0[0], r0[1])  # without them, position is invisible here
     with pytest.raises(ValueError, match="needs the patch grid"):
-        AffordanceEmbedder(pooling=build_pooling("hard"), vis_dim=4, llm_dim=6, position_frequencies=2)
+        AffordanceEmbedder(PoolingConfig(name="hard", position_frequencies=2), vis_dim=4, llm_dim=6)
 
 
 def test_mask_weighted_position_features_place_the_target_inside_a_patch() -> None:
     """position_weights=mask: the centroid averages the soft mask (sigmoid(G), or the given coverage),
     so two targets inside the same top-1 patch still get different position features, and an
     all-zero mask keeps the selection's centroid."""
-    from affordvla.models.pooling import AffordanceEmbedder, build_pooling
-
     torch.manual_seed(0)
-    kw = dict(vis_dim=4, llm_dim=6, grid=(1, 3), position_frequencies=2)
-    soft = AffordanceEmbedder(pooling=build_pooling("topk_st", k=1), position_weights="mask", **kw)
-    hard = AffordanceEmbedder(pooling=build_pooling("topk_st", k=1), **kw)
+    kw = dict(vis_dim=4, llm_dim=6, grid=(1, 3))
+    soft = AffordanceEmbedder(PoolingConfig(k=1, position_frequencies=2, position_weights="mask"), **kw)
+    hard = AffordanceEmbedder(PoolingConfig(k=1, position_frequencies=2), **kw)
     hard.load_state_dict(soft.state_dict())
     feats = torch.ones(2, 3, 4)
     # both pick patch 1 (top-1), but the second target spills more onto patch 2
@@ -302,4 +305,4 @@ def test_mask_weighted_position_features_place_the_target_inside_a_patch() -> No
     assert out.empty.tolist() == [False, True]
     torch.testing.assert_close(rm[1], hard.from_mask(feats, mask)[0][1])
     with pytest.raises(ValueError, match="position_weights"):
-        AffordanceEmbedder(pooling=build_pooling("hard"), position_weights="centre", **kw)
+        AffordanceEmbedder(PoolingConfig(name="hard", position_frequencies=2, position_weights="centre"), **kw)

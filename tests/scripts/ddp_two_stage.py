@@ -11,15 +11,15 @@ from conftest import TEST_SCALE  # noqa: E402
 
 from affordvla.models.build import build_policy, checkpoint_meta
 from affordvla.training.trainer import build_trainer
-from affordvla.config.validate import validate  # noqa: E402
+from affordvla.training.checks import check_fit_config  # noqa: E402
 from affordvla.data.datamodule import build_datamodule  # noqa: E402
-from affordvla.training.fit import compose_config  # noqa: E402
+from affordvla.config.store import compose_config  # noqa: E402
 from affordvla.training.module import AffordVLAModule  # noqa: E402
 
 cfg = compose_config([*TEST_SCALE, "schedule=two_stage", "schedule.stages.0.fraction=null", "schedule.stages.0.steps=2",
                       "trainer.max_steps=4", "optim.warmup_ratio=null", "optim.warmup_steps=0", "logger=none",
                       "trainer.strategy=ddp", "trainer.devices=2"])
-schedule = validate(cfg)
+schedule = check_fit_config(cfg)
 dm = build_datamodule(cfg.data, cfg.action_head)
 policy = build_policy(cfg, dm.stats())
 module = AffordVLAModule(policy, schedule, cfg.optim, checkpoint_meta(cfg, policy))

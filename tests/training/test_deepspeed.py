@@ -20,7 +20,7 @@ import torch
 
 from affordvla.inference.checkpoint import checkpoint_config, load_policy, read_checkpoint
 from affordvla.errors import ConfigError
-from affordvla.config.validate import validate
+from affordvla.training.checks import check_fit_config
 
 ROOT = Path(__file__).resolve().parents[2]
 # one build folder per stack: the op's build files record the interpreter's paths, so the main venv
@@ -132,7 +132,7 @@ def test_one_process_zero2_with_gradient_accumulation_from_the_trainer(tmp_path)
 ])
 def test_bad_deepspeed_settings_fail_before_training(compose, overrides, needle):
     with pytest.raises(ConfigError, match=needle):
-        validate(compose(*overrides))
+        check_fit_config(compose(*overrides))
 
 
 def test_consolidate_cli_rejects_a_non_deepspeed_path(tmp_path):

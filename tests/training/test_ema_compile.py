@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-from affordvla.config.validate import validate
+from affordvla.training.checks import check_fit_config
 from affordvla.errors import ConfigError
 from affordvla.inference.checkpoint import load_policy, policy_state, read_checkpoint
 from affordvla.models.build import EMA_KEY, build_policy
@@ -22,7 +22,7 @@ def _synthetic_policy(compose, *overrides):
     from affordvla.data.datamodule import build_datamodule
 
     cfg = compose(EXP, *overrides)
-    schedule = validate(cfg)
+    schedule = check_fit_config(cfg)
     dm = build_datamodule(cfg.data, cfg.action_head)
     dm.setup("fit")
     torch.manual_seed(0)
@@ -105,13 +105,13 @@ def test_resume_restores_the_average(compose, tmp_path):
 
 def test_bad_ema_and_compile_keys_fail_before_any_work(compose):
     with pytest.raises(ConfigError, match="optim.ema.decay"):
-        validate(compose(EXP, "optim.ema.enabled=true", "optim.ema.decay=1.0"))
+        check_fit_config(compose(EXP, "optim.ema.enabled=true", "optim.ema.decay=1.0"))
     with pytest.raises(ConfigError, match="trainer.compile.*'actionhead'.*valid: action_head"):
-        validate(compose(EXP, "trainer.compile=[actionhead]"))
+        check_fit_config(compose(EXP, "trainer.compile=[actionhead]"))
     with pytest.raises(ConfigError, match="compile_mode"):
-        validate(compose(EXP, "trainer.compile_mode=fastest"))
+        check_fit_config(compose(EXP, "trainer.compile_mode=fastest"))
     with pytest.raises(ConfigError, match="exclude each other"):
-        validate(compose(EXP, "optim.fused=true", "optim.foreach=true"))
+        check_fit_config(compose(EXP, "optim.fused=true", "optim.foreach=true"))
 
 
 def test_compiled_training_step_matches_eager(compose):

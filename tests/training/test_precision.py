@@ -17,7 +17,7 @@ import pytest
 import torch
 from lightning.pytorch.plugins.precision import HalfPrecision
 
-from affordvla.config.validate import validate
+from affordvla.training.checks import check_fit_config
 from affordvla.data.datamodule import build_datamodule
 from affordvla.data.normalize import KeyNormalizer
 from affordvla.inference.checkpoint import read_checkpoint
@@ -60,7 +60,7 @@ def test_normalisation_stats_survive_a_bf16_cast_at_full_precision():
 
 def _policy_and_batch(compose, *overrides):
     cfg = compose("affordance=internal", "schedule=one_stage_pred", "pooling=topk_st", *overrides)
-    validate(cfg)
+    check_fit_config(cfg)
     dm = build_datamodule(cfg.data, cfg.action_head)
     return build_policy(cfg, dm.stats()), next(iter(dm.val_dataloader()))
 

@@ -18,11 +18,11 @@ def test_quickstart_config_is_the_full_model_on_the_builtin_task(compose):
     assert cfg.record.enabled and cfg.record.task == "pick_cube" and cfg.data.name == "lerobot"
     assert cfg.callbacks.sim_eval.enabled and cfg.callbacks.sim_eval.at_end and cfg.callbacks.sim_eval.trials == 50
     assert cfg.report.enabled and cfg.report.targets == {"success_rate": 0.6, "mask_iou": 0.6}
-    from affordvla.config.validate import validate
+    from affordvla.training.checks import check_fit_config
 
     for args in (["experiment=quickstart", "pooling=hard"], ["experiment=quickstart", "pooling=soft"],
                  ["experiment=quickstart_no_affordance"]):  # the README's CPU ablation rows
-        validate(compose(*args, scale=False))
+        check_fit_config(compose(*args, scale=False))
     none = compose("experiment=quickstart_no_affordance", scale=False)
     assert none.affordance.source == "none" and len(none.schedule.stages) == 1
     for key in ("record", "data", "trainer", "callbacks", "optim", "backbone", "action_head", "seed"):
@@ -31,7 +31,8 @@ def test_quickstart_config_is_the_full_model_on_the_builtin_task(compose):
 
 def test_shortened_demo_end_to_end(tmp_path, capsys):
     require_sim_python()
-    from affordvla.training.fit import compose_config, run
+    from affordvla.config.store import compose_config
+    from affordvla.training.fit import run
 
     data = tmp_path / "pick_cube"
     cfg = compose_config([

@@ -20,7 +20,7 @@ from affordvla.models.build import build_policy, checkpoint_meta
 from affordvla.training.trainer import build_trainer
 from affordvla.inference.checkpoint import read_checkpoint
 from affordvla.errors import ConfigError
-from affordvla.config.validate import validate
+from affordvla.training.checks import check_fit_config
 from affordvla.data.datamodule import build_datamodule
 from affordvla.data.sampler import ResumableDataLoader, ResumableSampler
 from affordvla.training.module import AffordVLAModule
@@ -59,7 +59,7 @@ class CrashAt(L.Callback):
 
 
 def _train(cfg, run_dir: Path, *callbacks, ckpt_path=None):
-    schedule = validate(cfg)
+    schedule = check_fit_config(cfg)
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     dm = build_datamodule(cfg.data, cfg.action_head)
     policy = build_policy(cfg, dm.stats())
@@ -204,7 +204,7 @@ def test_resume_auto_continues_the_newest_run_of_the_name(compose, tmp_path):
 ])
 def test_bad_resume_settings_fail_clearly(compose, overrides, needle):
     with pytest.raises(ConfigError, match=needle):
-        validate(compose(*overrides))
+        check_fit_config(compose(*overrides))
 
 
 def test_cli_resume_auto_continues_an_earlier_run(tmp_path):

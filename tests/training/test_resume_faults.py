@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from affordvla.training.fit import compose_config, run
+from affordvla.config.store import compose_config
+from affordvla.training.fit import run
 from affordvla.training.resume import remove_stale_checkpoint_temps
 from tests.conftest import TEST_SCALE
 

@@ -20,11 +20,11 @@ from affordvla.training.trainer import build_callbacks, build_trainer
 from affordvla.models.build import build_policy, checkpoint_meta
 from affordvla.inference.checkpoint import read_checkpoint
 from affordvla.errors import ConfigError
-from affordvla.config.validate import validate
+from affordvla.training.checks import check_fit_config
 from affordvla.data.datamodule import build_datamodule
 from affordvla.training.module import AffordVLAModule
 from affordvla.training.sim_eval import SimEvalCallback, SimEvalWarning, _Eval, guarded_argv
-from tests.conftest import require_sim_python
+from tests.conftest import process_alive, processes_gone, require_sim_python
 
 ROOT = Path(__file__).resolve().parents[2]
 FAKE = ROOT / "tests" / "scripts" / "fake_sim_evaluator.py"
@@ -41,7 +41,7 @@ def _sim_eval_overrides(command: list[str] | None, **kw) -> list[str]:
 
 def _fit(compose, run_dir: Path, *overrides: str, extra_callbacks=(), checkpointing=False, ckpt_path=None):
     cfg = compose("schedule=one_stage_pred", "trainer.limit_val_batches=0", "logger=csv", *overrides)
-    schedule = validate(cfg)
+    schedule = check_fit_config(cfg)
     dm = build_datamodule(cfg.data, cfg.action_head)
     policy = build_policy(cfg, dm.stats())
     module = AffordVLAModule(policy, schedule, cfg.optim, checkpoint_meta(cfg, policy))
@@ -63,14 +63,6 @@ def _metric_rows(run_dir: Path) -> list[dict]:
 
 def _ours(warned) -> list[str]:
     return [str(w.message) for w in warned if issubclass(w.category, SimEvalWarning)]
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (FileNotFoundError, ProcessLookupError):
-        return False
-    return state not in ("Z", "X")  # a zombie whose parent is gone is dead, just not yet reaped
 
 
 def test_results_are_logged_at_the_checkpoint_step(compose, tmp_path):
@@ -127,7 +119,7 @@ def test_hung_evaluations_are_killed_with_their_process_group_and_queued_ones_st
     assert cb.evaluated == {2: "timeout", 4: "timeout"} and cb.pending_steps == []
     for step in (2, 4):
         evaluator, grandchild = map(int, (tmp_path / "sim_eval" / f"step_{step}" / "pids.txt").read_text().split())
-        assert not _alive(evaluator) and not _alive(grandchild)  # both ignored SIGTERM: SIGKILLed as a group
+        assert processes_gone(evaluator, grandchild)  # both ignored SIGTERM: SIGKILLed as a group
 
 
 def test_training_crash_waits_for_the_running_evaluation_and_skips_queued_ones(compose, tmp_path):
@@ -149,15 +141,15 @@ def test_training_crash_waits_for_the_running_evaluation_and_skips_queued_ones(c
     for step, rec in recs.items():
         pids = tmp_path / "sim_eval" / f"step_{step}" / "pids.txt"
         if rec["status"] != "skipped" and pids.exists():
-            assert not any(map(_alive, map(int, pids.read_text().split())))
+            assert processes_gone(*map(int, pids.read_text().split()))
 
 
 def test_guard_kills_the_evaluation_when_the_trainer_is_killed(tmp_path):
     out = tmp_path / "out"
     argv = guarded_argv(_fake("hang", "--ignore-term", "checkpoint=x", "sim=s", "trials=1", "workers=1", f"out={out}",
                               "seed=0"), parent_pid=-1, grace_s=0.5)
-    assert argv[5] == "-1"
-    trainer_code = ("import json, os, subprocess, sys, time; argv = json.loads(sys.argv[1]); argv[5] = str(os.getpid()); "
+    assert argv[4] == "-1"
+    trainer_code = ("import json, os, subprocess, sys, time; argv = json.loads(sys.argv[1]); argv[4] = str(os.getpid()); "
                     "p = subprocess.Popen(argv, start_new_session=True); print(p.pid, flush=True); time.sleep(600)")
     fake_trainer = subprocess.Popen([sys.executable, "-c", trainer_code, json.dumps(argv)], stdout=subprocess.PIPE, text=True)
     try:
@@ -166,14 +158,11 @@ def test_guard_kills_the_evaluation_when_the_trainer_is_killed(tmp_path):
         while not (out / "pids.txt").exists() and time.monotonic() < deadline:
             time.sleep(0.05)
         evaluator, grandchild = map(int, (out / "pids.txt").read_text().split())
-        assert _alive(guard) and _alive(evaluator) and _alive(grandchild)
+        assert process_alive(guard) and process_alive(evaluator) and process_alive(grandchild)
     finally:
         fake_trainer.kill()  # SIGKILL: no cleanup code of the trainer runs
         fake_trainer.wait()
-    deadline = time.monotonic() + 10
-    while any(map(_alive, (guard, evaluator, grandchild))) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert not any(map(_alive, (guard, evaluator, grandchild)))
+    assert processes_gone(guard, evaluator, grandchild, within_s=10)
 
 
 class _Stub:
@@ -231,7 +220,7 @@ def test_resumed_run_does_not_evaluate_a_step_twice(compose, tmp_path):
 def test_config_wiring_and_validation(compose, tmp_path):
     assert not any(isinstance(c, SimEvalCallback) for c in build_callbacks(compose(), tmp_path))
     cfg = compose(*_sim_eval_overrides(["my-eval", "--flag"], sim="pick_cube"), 'callbacks.sim_eval.overrides=["videos=0"]')
-    validate(cfg)
+    check_fit_config(cfg)
     (cb,) = [c for c in build_callbacks(cfg, tmp_path) if isinstance(c, SimEvalCallback)]
     ev = _Eval(6, cb.checkpoint_path(6), cb.out_dir(6))
     assert cb.eval_command(ev) == ["my-eval", "--flag", f"checkpoint={tmp_path}/checkpoints/sim_eval/step_6.ckpt", "sim=pick_cube",
@@ -241,8 +230,8 @@ def test_config_wiring_and_validation(compose, tmp_path):
                      ("callbacks.sim_eval.trials=0", "trials=0 must be >= 1"),
                      ('callbacks.sim_eval.overrides=["seed=3"]', "set callbacks.sim_eval.seed instead")]:
         with pytest.raises(ConfigError, match=msg):
-            validate(compose("callbacks.sim_eval.enabled=true", bad))
-    validate(compose("callbacks.sim_eval.every_n_steps=0"))  # disabled: not checked
+            check_fit_config(compose("callbacks.sim_eval.enabled=true", bad))
+    check_fit_config(compose("callbacks.sim_eval.every_n_steps=0"))  # disabled: not checked
 
 
 @pytest.mark.slow  # ~15-25 s on 2 cores: the evaluator's imports and a robosuite worker

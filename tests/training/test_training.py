@@ -15,14 +15,14 @@ from affordvla.models.build import build_policy, checkpoint_meta
 from affordvla.training.trainer import build_trainer
 from affordvla.inference.checkpoint import load_policy, read_checkpoint
 from affordvla.config.store import experiment_files
-from affordvla.config.validate import validate
+from affordvla.training.checks import check_fit_config
 from affordvla.data.datamodule import build_datamodule
 from affordvla.training.fit import run
 from affordvla.training.module import AffordVLAModule
 
 
 def _parts(cfg):
-    schedule = validate(cfg)
+    schedule = check_fit_config(cfg)
     dm = build_datamodule(cfg.data, cfg.action_head)
     policy = build_policy(cfg, dm.stats())
     module = AffordVLAModule(policy, schedule, cfg.optim, checkpoint_meta(cfg, policy))
@@ -88,7 +88,7 @@ def test_lr_schedule_warms_up_and_decays_to_min_per_stage(compose):
 
     cfg = compose("optim=adamw", "optim.warmup_ratio=null", "optim.warmup_steps=2", "trainer.max_steps=20",
                   "schedule.stages.0.fraction=null", "schedule.stages.0.steps=10")
-    schedule = validate(cfg)
+    schedule = check_fit_config(cfg)
     peak = cfg.optim.lr_rest
     f = [lr_factor(s, peak, cfg.optim, schedule) * peak for s in range(20)]
     assert f[0] == pytest.approx(peak / 2) and f[1] == pytest.approx(peak)  # warmup

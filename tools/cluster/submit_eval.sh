@@ -45,12 +45,12 @@ import sys
 from pathlib import Path
 
 from affordvla.errors import ConfigError
-from affordvla.evaluation.runner import compose_eval_config, validate
+from affordvla.evaluation.runner import check_eval_config, compose_eval_config
 
 n, argv = int(sys.argv[1]), sys.argv[2:]
 try:
     cfg = compose_eval_config([*argv, f"shard={n - 1}/{n}"])
-    validate(cfg)
+    check_eval_config(cfg)
     ckpt = Path(cfg.checkpoint)
     if ckpt.is_dir():
         from affordvla.inference.checkpoint import is_checkpoint, is_deepspeed_checkpoint

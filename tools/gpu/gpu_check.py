@@ -140,7 +140,7 @@ def gpu_tests(args, budget: Budget) -> dict:
 
 # ----------------------------------------------------------------------------- the 4B models
 def compose(args, variant: str, extra: tuple[str, ...] = ()):
-    from affordvla.training.fit import compose_config
+    from affordvla.config.store import compose_config
 
     if args.smoke:
         base = ["scale=smoke", "experiment=synthetic_afford_vla", "data.batch_size=2"]
@@ -249,7 +249,7 @@ def latency(args, budget: Budget) -> dict:
 
 def training(args, budget: Budget) -> dict:
     from affordvla.training.optim import build_optimizer
-    from affordvla.config.validate import validate
+    from affordvla.training.checks import check_fit_config
     from affordvla.training.schedule import FREEZABLE
 
     big = torch.cuda.is_available() and torch.cuda.get_device_properties(0).total_memory >= 120 * 2**30
@@ -270,7 +270,7 @@ def training(args, budget: Budget) -> dict:
         row = {"run": name, "gradient_checkpointing": checkpointing, "batch_size": batch_size}
         try:
             policy = build(args, cfg, torch.float32 if args.smoke else torch.bfloat16).train()
-            schedule = validate(cfg, check_data_paths=False)
+            schedule = check_fit_config(cfg, check_data_paths=False)
             stage = schedule.stages[0] if stage_kind == "stage1" else schedule.stages[-1]
             freeze = set(stage.freeze) | ({"vlm"} if name == "vlm_frozen" else set())
             groups = policy.parameter_groups()
@@ -305,7 +305,7 @@ def training(args, budget: Budget) -> dict:
             policy = opt = batch = step = None  # noqa: F841 - released before the next run
         _free(args.device)
         rows.append(row)
-    from affordvla.training.fit import dry_run
+    from affordvla.training.dry_run import dry_run
 
     est = dry_run(compose(args, "full", ("trainer=deepspeed_zero2", "trainer.devices=1", "dry_run=true")),
                   Path(args.out) / "dry_run")["dry_run"]

@@ -42,9 +42,7 @@ import math
 import os
 import shlex
 import shutil
-import subprocess
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,10 +54,12 @@ from affordvla import cli
 from affordvla.errors import ConfigError
 from affordvla.reporting.tables import ABLATIONS, SeedResult, ablation_table
 from affordvla.utils.io import atomic_write_text
-from affordvla.utils.proc import kill_process_group
+from affordvla.utils.proc import run_logged, tail
 
 LAUNCH = ("missing", "never", "all")
 EVALUATE = ("missing", "never", "all")
+#: lines of a failed run's log printed (without verbose=true)
+LOG_TAIL_LINES = 15
 #: evaluation through the training callback: only the final checkpoint (at_end)
 _NEVER_STEPS = 1_000_000_000
 
@@ -260,13 +260,13 @@ def jobs_for(cfg: AblateConfig) -> list[Job]:
 def check_configs(settings: Settings, jobs: Sequence[Job]) -> None:
     """Compose and validate every run's fit config (as the subprocess will) before launching any."""
     from affordvla.errors import ConfigError
-    from affordvla.config.validate import validate
-    from affordvla.training.fit import compose_config
+    from affordvla.training.checks import check_fit_config
+    from affordvla.config.store import compose_config
 
     for job in jobs:
         overrides = settings.fit_command(job)[3:]
         try:
-            validate(compose_config(overrides))
+            check_fit_config(compose_config(overrides))
         except ConfigError as exc:
             raise ConfigError(f"{job.experiment} seed {job.seed}: invalid configuration: {exc}") from None
         except Exception as exc:  # Hydra / OmegaConf composition errors name the key
@@ -276,48 +276,6 @@ def check_configs(settings: Settings, jobs: Sequence[Job]) -> None:
 
 
 # ============================================================================ subprocesses
-def _run_logged(cmd: Sequence[str], log_path: Path, timeout_s: float | None, echo: bool,
-                env: dict[str, str] | None = None) -> tuple[int, bool, float]:
-    """Run ``cmd`` in its own process group (in ``env``, default this process's environment), output
-    to ``log_path`` (and the console with ``echo``). Returns (returncode, timed_out, wall seconds);
-    the whole group is killed on timeout or Ctrl-C."""
-    log_path.parent.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ if env is None else env)
-    env.setdefault("PYTHONUNBUFFERED", "1")
-    t0 = time.perf_counter()
-    timed_out = threading.Event()
-    with open(log_path, "wb") as log:
-        log.write(("$ " + shlex.join(cmd) + "\n").encode())
-        log.flush()
-        proc = subprocess.Popen(list(cmd), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
-                                env=env)
-
-        def on_timeout() -> None:
-            timed_out.set()
-            kill_process_group(proc, 5.0)
-
-        timer = threading.Timer(timeout_s, on_timeout) if timeout_s else None
-        if timer:
-            timer.daemon = True
-            timer.start()
-        try:
-            assert proc.stdout is not None
-            for line in proc.stdout:
-                log.write(line)
-                log.flush()
-                if echo:
-                    sys.stdout.write(line.decode("utf-8", errors="replace"))
-                    sys.stdout.flush()
-            rc = proc.wait()
-        except BaseException:
-            kill_process_group(proc, 5.0)
-            raise
-        finally:
-            if timer:
-                timer.cancel()
-    return rc, timed_out.is_set(), time.perf_counter() - t0
-
-
 def failure_reason(log_path: Path, fallback: str) -> str:
     """The most telling line of a failed run's log: our CLI's error line, else an exception line."""
     try:
@@ -333,13 +291,6 @@ def failure_reason(log_path: Path, fallback: str) -> str:
         if re.match(r"^[\w.]*(Error|Exception|Interrupt|Exit)\b", line):
             return line
     return lines[-1] if lines else fallback
-
-
-def _tail(path: Path, n: int = 15) -> str:
-    try:
-        return "\n".join(path.read_text(errors="replace").splitlines()[-n:])
-    except OSError:
-        return ""
 
 
 # ============================================================================ collect
@@ -422,7 +373,7 @@ class Runner:
         cmd = self.s.fit_command(job)
         log_path = job.run_dir / "ablate_fit.log"
         self.log(f"[ablate] train {job.experiment} seed {job.seed} -> {job.run_dir} (log {log_path.name})")
-        rc, timed_out, wall = _run_logged(cmd, log_path, self.s.preset.fit_timeout_s, self.s.cfg.verbose)
+        rc, timed_out, wall = run_logged(cmd, log_path, self.s.preset.fit_timeout_s, self.s.cfg.verbose)
         if timed_out:
             res.train, res.train_reason = "failed", f"timed out after {self.s.preset.fit_timeout_s:.0f}s"
         elif rc != 0:
@@ -437,7 +388,7 @@ class Runner:
         msg = "ok" if res.train == "ok" else f"FAILED: {res.train_reason}"
         self.log(f"[ablate] train {job.experiment} seed {job.seed}: {msg} ({wall:.0f}s)")
         if res.train != "ok" and not self.s.cfg.verbose:
-            self.log(_tail(log_path))
+            self.log(tail(log_path, LOG_TAIL_LINES))
         return res
 
     def evaluate(self, job: Job, res: SeedResult, mode: str) -> None:
@@ -462,7 +413,7 @@ class Runner:
         cmd = self.s.eval_command(job)
         log_path = out.parent / f"{out.name}.log"
         self.log(f"[ablate] evaluate {job.experiment} seed {job.seed}: {sim}, {trials} episodes, {self.s.workers} worker(s)")
-        rc, timed_out, wall = _run_logged(cmd, log_path, self.s.preset.eval_timeout_s, self.s.cfg.verbose)
+        rc, timed_out, wall = run_logged(cmd, log_path, self.s.preset.eval_timeout_s, self.s.cfg.verbose)
         got = _sim_from_result(_read_json(out / "results.json"), sim, trials) if rc == 0 else None
         if timed_out:
             res.sim, res.sim_reason = "failed", f"timed out after {self.s.preset.eval_timeout_s:.0f}s"
@@ -475,7 +426,7 @@ class Runner:
         msg = f"{res.successes}/{res.episodes}" if res.sim == "ok" else f"FAILED: {res.sim_reason}"
         self.log(f"[ablate] evaluate {job.experiment} seed {job.seed}: {msg} ({wall:.0f}s)")
         if res.sim == "failed" and not self.s.cfg.verbose:
-            self.log(_tail(log_path))
+            self.log(tail(log_path, LOG_TAIL_LINES))
 
     def run(self, jobs: Sequence[Job]) -> dict[str, list[SeedResult]]:
         results: dict[str, list[SeedResult]] = {}

@@ -28,20 +28,21 @@ def probe(overrides: Sequence[str]) -> dict:
     import lightning as L
     import torch
 
-    from affordvla.config.validate import validate
+    from affordvla.training.checks import check_fit_config
     from affordvla.data.datamodule import build_datamodule
     from affordvla.models.build import build_policy
-    from affordvla.training.fit import compose_config, ensure_recorded
+    from affordvla.config.store import compose_config
+    from affordvla.training.fit import ensure_recorded
     from affordvla.training.module import joint_loss
 
     cfg = compose_config([*overrides, "data.cache=none"])
     if cfg.record.enabled:
         ensure_recorded(cfg)
-    schedule = validate(cfg)
+    schedule = check_fit_config(cfg)
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     torch.set_float32_matmul_precision("high")
     dm = build_datamodule(cfg.data, cfg.action_head)
-    dm.validate()
+    dm.check_data()
     policy = build_policy(cfg, dm.stats())
     policy.train()
     stage = schedule.stages[0]

@@ -39,10 +39,11 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
 from affordvla import cli
-from affordvla.ablation.ablate import _metrics, _read_json, _run_logged, _tail, callback_result, failure_reason, Job
+from affordvla.ablation.ablate import LOG_TAIL_LINES, _metrics, _read_json, callback_result, failure_reason, Job
 from affordvla.ablation.kernel_probe import KERNEL_SWITCHES
 from affordvla.errors import ConfigError
 from affordvla.utils.io import atomic_write_text
+from affordvla.utils.proc import run_logged, tail
 from affordvla.utils.stats import wilson_interval
 
 #: kernel path -> the environment switches it sets (every other switch of KERNEL_SWITCHES is unset)
@@ -185,16 +186,16 @@ def fit_command(cfg: SpreadConfig, run: Run) -> List[str]:
 
 def eval_settings(cfg: SpreadConfig) -> tuple[str, int]:
     """(sim, episodes) of the experiment's evaluation callback, which every run must have on."""
-    from affordvla.training.fit import compose_config
+    from affordvla.config.store import compose_config
 
     try:
         fc = compose_config([f"experiment={cfg.experiment}", *cfg.overrides])
     except Exception as exc:  # Hydra / OmegaConf composition errors name the key
         raise ConfigError(f"experiment={cfg.experiment} with overrides {cfg.overrides} does not compose: "
                           f"{type(exc).__name__}: {' '.join(str(exc).split())}") from None
-    from affordvla.config.validate import validate
+    from affordvla.training.checks import check_fit_config
 
-    validate(fc)
+    check_fit_config(fc)
     se = fc.callbacks.sim_eval
     if not se.enabled or not se.at_end:
         raise ConfigError(f"experiment={cfg.experiment}: callbacks.sim_eval must evaluate the final checkpoint "
@@ -239,7 +240,7 @@ def train(cfg: SpreadConfig, run: Run, log=print) -> None:
     cmd = fit_command(cfg, run)
     log_path = run.run_dir / "spread_fit.log"
     log(f"[spread] train {run.kernel} seed {run.seed} -> {run.run_dir}")
-    rc, timed_out, wall = _run_logged(cmd, log_path, cfg.fit_timeout_s, cfg.verbose, env=kernel_env(run.kernel))
+    rc, timed_out, wall = run_logged(cmd, log_path, cfg.fit_timeout_s, cfg.verbose, env=kernel_env(run.kernel))
     status = {"returncode": rc, "timed_out": timed_out, "wall_s": round(wall, 1), "command": cmd,
               "env": KERNELS[run.kernel], "kernel": run.kernel, "finished_unix": time.time()}
     if timed_out:
@@ -249,7 +250,7 @@ def train(cfg: SpreadConfig, run: Run, log=print) -> None:
     atomic_write_text(run.run_dir / "spread.json", json.dumps(status, indent=1))
     log(f"[spread] train {run.kernel} seed {run.seed}: " + (status.get("reason") or "ok") + f" ({wall:.0f}s)")
     if status.get("reason") and not cfg.verbose:
-        log(_tail(log_path))
+        log(tail(log_path, LOG_TAIL_LINES))
 
 
 def collect(run: Run, sim: str, trials: int) -> Run:

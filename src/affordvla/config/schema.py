@@ -1,9 +1,13 @@
 """Typed (structured) configuration: one dataclass per config group, composed by Hydra.
 
 Every YAML under ``configs/`` merges into these dataclasses in struct mode, so an unknown key or a
-value of the wrong type fails at composition time, naming the key. Choices among registered
-components (pooling strategy, affordance source, ...) are checked in :mod:`affordvla.config.validate`
-before any model is built.
+value of the wrong type fails at composition time, naming the key.
+
+Each fixed list of valid values is declared here once, as a tuple constant beside the field that
+takes it (``option(..., choices=...)``, so ``--help`` shows it); everything else imports it. The values
+are checked by :mod:`affordvla.config.checks` (the config's own invariants) and, for choices among
+registered components (pooling strategy, affordance source, ...), by
+:func:`affordvla.training.checks.check_fit_config` before any model is built.
 """
 
 from __future__ import annotations
@@ -13,7 +17,7 @@ from typing import Any, Dict, List, Optional
 
 from omegaconf import MISSING
 
-from affordvla.cli import option
+from affordvla.config.options import option
 
 
 @dataclass
@@ -40,6 +44,12 @@ class ImageConfig:
     mean: List[float] = field(default_factory=lambda: [0.5, 0.5, 0.5])
     #: per-channel normalisation std
     std: List[float] = field(default_factory=lambda: [0.5, 0.5, 0.5])
+
+
+#: attention kernels backbone.attn_implementation takes
+ATTN_IMPLEMENTATIONS = ("eager", "sdpa", "flash_attention_2")
+#: parameter dtypes backbone.dtype takes (torch dtypes of the same name)
+BACKBONE_DTYPES = ("float32", "bfloat16", "float16")
 
 
 @dataclass
@@ -98,12 +108,12 @@ class BackboneConfig:
     deepstack_visual_indexes: List[int] = field(default_factory=lambda: [1])
     image: ImageConfig = field(default_factory=ImageConfig)
     #: attention kernel
-    attn_implementation: str = "sdpa"
+    attn_implementation: str = option("sdpa", choices=ATTN_IMPLEMENTATIONS)
     #: one batched attention call for same-size images and a matmul patch embedding in the vision
     #: encoder (same weights and maths; affordvla.models.fused_vision); false: transformers' own
     fused_vision: bool = True
     #: parameter dtype of the backbone
-    dtype: str = "float32"
+    dtype: str = option("float32", choices=BACKBONE_DTYPES)
     #: recompute activations in backward (memory for time)
     gradient_checkpointing: bool = False
     #: train the vision encoder or not
@@ -127,6 +137,12 @@ class AffordanceHeadConfig:
     mlp_dim: int = 1024
 
 
+#: mask logits -> weights of ``pooling=soft`` (pooling.normalization)
+POOLING_NORMALIZATIONS = ("sigmoid", "softmax")
+#: what the position features' centroid averages (pooling.position_weights)
+POSITION_WEIGHTS = ("selection", "mask")
+
+
 @dataclass
 class PoolingConfig:
     """Mask pooling: ``hard`` (region), ``soft`` (dense), ``topk_st`` (sparse top-k straight-through)."""
@@ -139,14 +155,14 @@ class PoolingConfig:
     tau: float = 1.0
     #: hard pooling: mask probability above which a patch is in the region
     threshold: float = 0.5
-    #: mask logits -> weights: sigmoid or softmax
-    normalization: str = "sigmoid"
+    #: soft pooling: mask logits -> weights
+    normalization: str = option("sigmoid", choices=POOLING_NORMALIZATIONS)
     #: extension (paper: 0): Fourier features of the selection's centroid on the patch grid are
     #: concatenated to the pooled feature before W_aff (affordvla.models.pooling.AffordanceEmbedder)
     position_frequencies: int = 0
     #: the centroid's weights: ``selection`` (the pooling's own) or ``mask`` (the soft mask, sigmoid(G)
     #: or the given coverage: sub-patch precise)
-    position_weights: str = "selection"
+    position_weights: str = option("selection", choices=POSITION_WEIGHTS)
 
 
 @dataclass
@@ -167,6 +183,12 @@ class AffordanceConfig:
     segmenter: Optional[str] = None
 
 
+#: the masks a stage pools: ground truth or the head's prediction (schedule.stages[i].pool_with)
+POOL_WITH = ("gt", "predicted")
+#: the parts a stage can freeze (schedule.stages[i].freeze)
+FREEZABLE = ("vlm", "action_head", "w_aff", "affordance_head", "aff_queries")
+
+
 @dataclass
 class StageConfig:
     """One training stage. Length: ``steps`` or ``fraction`` of trainer.max_steps; a last stage with
@@ -178,10 +200,10 @@ class StageConfig:
     steps: Optional[int] = None
     #: stage length as a fraction of trainer.max_steps
     fraction: Optional[float] = None
-    #: masks pooled in this stage: gt or predicted
-    pool_with: str = "predicted"
-    #: parts not trained in this stage (vlm, affordance_head, action_head, w_aff)
-    freeze: List[str] = field(default_factory=list)
+    #: masks pooled in this stage
+    pool_with: str = option("predicted", choices=POOL_WITH)
+    #: parts not trained in this stage
+    freeze: List[str] = option(default_factory=list, choices=FREEZABLE)
     #: weight of the flow-matching loss
     act_loss_weight: float = 1.0
     #: weight of the BCE mask loss
@@ -196,6 +218,10 @@ class ScheduleConfig:
     name: str = "two_stage"
     #: the stages, in order
     stages: List[StageConfig] = field(default_factory=lambda: [StageConfig()])
+
+
+#: DiT block forms action_head.block takes (affordvla.models.action_head.BLOCKS builds each)
+ACTION_HEAD_BLOCKS = ("groot", "adaln_zero")
 
 
 @dataclass
@@ -234,7 +260,13 @@ class ActionHeadConfig:
     dropout: float = 0.0
     #: DiT block form: ``groot`` (GR00T's gate-free AdaLN on the attention norm, as the paper keeps
     #: it) or ``adaln_zero`` (the DiT paper's zero-initialised gated AdaLN on attention and MLP)
-    block: str = "groot"
+    block: str = option("groot", choices=ACTION_HEAD_BLOCKS)
+
+
+#: per-key normalisations (data.normalization.action / .state; affordvla.data.normalize)
+NORMALIZATION_MODES = ("min_max", "mean_std", "identity")
+#: where the normalisation statistics come from (data.normalization.stats)
+NORMALIZATION_STATS = ("meta", "compute")
 
 
 @dataclass
@@ -242,12 +274,12 @@ class NormalizationConfig:
     """Per-key normalisation: ``min_max`` (to [-1, 1]), ``mean_std``, ``identity``.
     ``*_identity_dims``: dims kept raw (reference: the gripper, last action dim)."""
 
-    #: action normalisation (min_max, mean_std, identity)
-    action: str = "min_max"
-    #: state normalisation (min_max, mean_std, identity)
-    state: str = "min_max"
+    #: action normalisation
+    action: str = option("min_max", choices=NORMALIZATION_MODES)
+    #: state normalisation
+    state: str = option("min_max", choices=NORMALIZATION_MODES)
     #: ``meta``: read meta/stats.json where it has the key (else compute); ``compute``: from the training frames
-    stats: str = "meta"
+    stats: str = option("meta", choices=NORMALIZATION_STATS)
     #: action dims kept raw (the gripper)
     action_identity_dims: List[int] = field(default_factory=lambda: [-1])
     #: state dims kept raw
@@ -279,6 +311,10 @@ class DatasetSourceConfig:
     #: its share of the samples drawn
     weight: float = 1.0
     mask_root: Optional[str] = None  # mask root of this dataset (null: <root>/affordance_masks)
+
+
+#: data.cache: ``none`` (decode per sample) or ``memory`` (decode once at start-up)
+DATA_CACHES = ("none", "memory")
 
 
 @dataclass
@@ -325,7 +361,7 @@ class DataConfig:
     #: lerobot: ``memory`` decodes every frame (resized) and reads every mask once at start-up,
     #: episode by episode, through the same reader and checks, and serves samples from RAM;
     #: ``none`` decodes per sample. A dataset over ``cache_max_gb`` is not cached (logged).
-    cache: str = "none"
+    cache: str = option("none", choices=DATA_CACHES)
     #: data.cache=memory only up to this size
     cache_max_gb: float = 4.0
     #: seed of the split and the sampler
@@ -444,9 +480,13 @@ class TrainerConfig:
     benchmark: bool = False
     #: parts of the policy whose forward is torch.compile'd for training (affordvla.training.compile):
     #: any of COMPILE_PARTS, e.g. [action_head, language_model]; [] = eager
-    compile: List[str] = field(default_factory=list)
-    #: torch.compile mode (null: default; reduce-overhead, max-autotune, max-autotune-no-cudagraphs)
-    compile_mode: Optional[str] = None
+    compile: List[str] = option(default_factory=list, choices=COMPILE_PARTS)
+    #: torch.compile mode (null: default)
+    compile_mode: Optional[str] = option(None, choices=COMPILE_MODES)
+
+
+#: loggers logger.name takes
+LOGGERS = ("csv", "tensorboard", "wandb", "none")
 
 
 @dataclass
@@ -454,7 +494,7 @@ class LoggerConfig:
     """``csv``, ``tensorboard``, ``wandb`` (offline unless ``offline: false``) or ``none``."""
 
     #: logger
-    name: str = "csv"
+    name: str = option("csv", choices=LOGGERS)
     #: wandb / tensorboard project
     project: str = "affordvla"
     #: wandb: null = online when a login exists (WANDB_API_KEY or `wandb login`'s ~/.netrc), else offline;
@@ -522,6 +562,10 @@ class CallbacksConfig:
     sim_eval: SimEvalConfig = field(default_factory=SimEvalConfig)
 
 
+#: video codecs of recorded / converted datasets
+VIDEO_CODECS = ("av1", "h264")
+
+
 @dataclass
 class RecordConfig:
     """Arguments of ``python -m affordvla.record``, and (with ``enabled``) fit's ``record`` section."""
@@ -537,7 +581,7 @@ class RecordConfig:
     keep_failed: bool = option(False, "keep failed expert episodes in the dataset (they are counted either way)")
     overwrite: bool = option(False, "replace an existing dataset at out whose fingerprint differs")
     fps: Optional[int] = option(None, "dataset fps (default and only valid value: the task's control_freq, 10)")
-    codec: str = option("av1", "video codec", choices=("av1", "h264"))
+    codec: str = option("av1", "video codec", choices=VIDEO_CODECS)
     episode_timeout_s: float = option(300.0, "a worker that finishes no episode for this long is restarted")
     progress: bool = option(True, "show a tqdm progress bar (stderr)")
     spec: Dict[str, Any] = option(help="task spec overrides (spec.KEY=VALUE)", default_factory=dict)
@@ -555,7 +599,7 @@ class RecordSectionConfig(RecordConfig):
 @dataclass
 class ReportConfig:
     """The run report (``<run_dir>/report``): results vs targets, loss curves, held-out masks,
-    a rollout, the config and wall time per phase (affordvla.report)."""
+    a rollout, the config and wall time per phase (affordvla.reporting.report)."""
 
     #: write <run_dir>/report at the end of training
     enabled: bool = False
@@ -593,6 +637,10 @@ class ScaleConfig:
     stage1: Stage1Config = field(default_factory=Stage1Config)
 
 
+#: resume modes (the resume key)
+RESUME_MODES = ("never", "auto")
+
+
 @dataclass
 class FitConfig:
     #: experiment name (run folders, loggers)
@@ -603,9 +651,9 @@ class FitConfig:
     run_dir: str = "runs/default"
     #: resume from this checkpoint (weights, optimizer, LR schedule, RNG, data position, stage, logger run id)
     ckpt_path: Optional[str] = None
-    #: never | auto: auto resumes from <run_dir>/checkpoints/last.ckpt, else from the newest last.ckpt
+    #: auto resumes from <run_dir>/checkpoints/last.ckpt, else from the newest last.ckpt
     #: of an earlier run of the same name (runs/<name>/*/), else starts fresh
-    resume: str = "never"
+    resume: str = option("never", choices=RESUME_MODES)
     #: check everything that can be checked without training (config, data if present, the model's
     #: shapes and parameter groups on the meta device, the strategy and batch plan), write
     #: <run_dir>/dry_run.json, and exit

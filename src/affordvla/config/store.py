@@ -12,8 +12,11 @@ from __future__ import annotations
 import os
 from functools import lru_cache
 from pathlib import Path
+from typing import Sequence
 
+from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
+from hydra.core.global_hydra import GlobalHydra
 from omegaconf import DictConfig, OmegaConf
 
 from affordvla.config.schema import FitConfig
@@ -75,3 +78,12 @@ def register_configs() -> None:
     cs.store(name="fit_schema", node=FitConfig)
     for name, path in experiment_files().items():
         cs.store(group="experiment", name=name, node=_load_experiment(path), package="_global_", provider=str(path))
+
+
+def compose_config(overrides: Sequence[str] = (), hydra_node: bool = False) -> DictConfig:
+    """The composed ``fit`` config (Hydra's compose API; its errors propagate). ``hydra_node``: keep
+    the ``hydra`` section (``hydra.*`` overrides then apply), as the fit command's job runner needs."""
+    register_configs()
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3", job_name="fit"):
+        return compose("fit", overrides=list(overrides), return_hydra_config=hydra_node)

@@ -16,9 +16,7 @@ size), and the output is written to a temporary folder that replaces ``out`` onl
 
 from __future__ import annotations
 
-import shutil
 import sys
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,6 +25,7 @@ from PIL import Image
 
 from affordvla import cli
 from affordvla.errors import InputError
+from affordvla.utils.io import atomic_folder
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
@@ -161,12 +160,11 @@ def convert(cfg: ConvertConfig) -> Path:
         **{f"observation.images.{cam}": {"dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channels"]}
            for cam, (h, w) in sizes.items()},
     }
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    # written in a fresh scratch folder beside ``out``; the old dataset is kept aside until the new one is in place
+    with atomic_folder(out, unique=True) as dest:
         from tqdm import tqdm
 
-        writer = LeRobotWriter(tmp / "dataset", fps=cfg.fps, features=features, robot_type=cfg.robot_type, video_codec=cfg.codec)
+        writer = LeRobotWriter(dest, fps=cfg.fps, features=features, robot_type=cfg.robot_type, video_codec=cfg.codec)
         for ep in tqdm(episodes, desc="convert", unit="episode"):
             for t in range(len(ep.state)):
                 frame = {"observation.state": ep.state[t], "action": ep.action[t], "task": ep.task}
@@ -179,11 +177,6 @@ def convert(cfg: ConvertConfig) -> Path:
                 writer.add_frame(frame)
             writer.save_episode()
         writer.finalize()
-        if out.exists():  # move the old dataset aside first, so a failed rename loses nothing
-            (out).rename(tmp / "previous")
-        (tmp / "dataset").rename(out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return out
 
 

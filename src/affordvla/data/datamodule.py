@@ -49,7 +49,7 @@ class SyntheticDataModule(L.LightningDataModule):
         if names != list(data.views):
             raise ValueError(f"data.views={list(data.views)} but the synthetic dataset renders views {names}")
 
-    def validate(self) -> None:
+    def check_data(self) -> None:
         """Generated data is valid by construction."""
 
     def stats(self) -> dict[str, dict[str, list[float]]]:
@@ -81,7 +81,7 @@ class SyntheticDataModule(L.LightningDataModule):
 class LeRobotDataModule(L.LightningDataModule):
     """One or more LeRobot datasets (``data.sources``), split by episode, mixed by weight.
 
-    :meth:`validate` is the start-up pass (``fit`` runs it before building the model): schema,
+    :meth:`check_data` is the start-up pass (``fit`` runs it before building the model): schema,
     dims, NaN/inf, empty episodes, mask columns and files, video frame counts. Frame-level
     problems fail the run unless ``data.skip_bad_frames``; then the skipped count is logged.
     """
@@ -91,7 +91,7 @@ class LeRobotDataModule(L.LightningDataModule):
     def __init__(self, data: DataConfig, action_head: ActionHeadConfig) -> None:
         super().__init__()
         from affordvla.data.lerobot import DatasetFormatError, LeRobotReader
-        from affordvla.data.lerobot_dataset import split_episodes
+        from affordvla.data.lerobot.samples import split_episodes
 
         if not data.sources:
             raise DatasetFormatError("data.sources is empty; add data.sources=[{root: /path/to/lerobot/dataset}]")
@@ -105,17 +105,17 @@ class LeRobotDataModule(L.LightningDataModule):
         self.splits = [split_episodes([e.index for e in r.episodes], data.val_fraction, data.seed + i) for i, r in enumerate(self.readers)]
         self._built: tuple | None = None
 
-    def validate(self) -> None:
-        from affordvla.data.lerobot_dataset import validate_source
+    def check_data(self) -> None:
+        from affordvla.data.lerobot.samples import check_source
 
         if self.reports is not None:
             return
         reports = []
         for reader, src in zip(self.readers, self.cfg.sources):
-            rep = validate_source(reader, src, self.cfg.modality, self.cfg.views, self.cfg.mask_keys,
-                                  action_dim=self.action_cfg.action_dim, state_dim=self.action_cfg.state_dim,
-                                  check_files=self.cfg.check_files, image_size=self.cfg.image_size,
-                                  deep=self.cfg.deep_check)
+            rep = check_source(reader, src, self.cfg.modality, self.cfg.views, self.cfg.mask_keys,
+                               action_dim=self.action_cfg.action_dim, state_dim=self.action_cfg.state_dim,
+                               check_files=self.cfg.check_files, image_size=self.cfg.image_size,
+                               deep=self.cfg.deep_check)
             rep.raise_if_failed(self.cfg.skip_bad_frames)
             if rep.bad_rows:
                 log.warning("%s: skipping %d bad frames (data.skip_bad_frames=true): %s", reader.root, len(rep.bad_rows),
@@ -130,9 +130,9 @@ class LeRobotDataModule(L.LightningDataModule):
         return sum(ds.bad_frames_skipped for split in self._built for ds in split)
 
     def _datasets(self):
-        from affordvla.data.lerobot_dataset import LeRobotChunkDataset
+        from affordvla.data.lerobot.samples import LeRobotChunkDataset
 
-        self.validate()
+        self.check_data()
         if self._built is None:
             train, val = [], []
             for reader, src, (tr, va), rep in zip(self.readers, self.cfg.sources, self.splits, self.reports):
@@ -163,7 +163,7 @@ class LeRobotDataModule(L.LightningDataModule):
         self.cache_info = {"frames": frames, "bytes": need, "seconds": round(time.perf_counter() - t0, 2)}
 
     def stats(self) -> dict[str, dict[str, list[float]]]:
-        from affordvla.data.lerobot_dataset import combine_stats, source_stats
+        from affordvla.data.lerobot.samples import combine_stats, source_stats
 
         train, _ = self._datasets()
         out = {}

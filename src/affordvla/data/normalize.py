@@ -14,9 +14,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from affordvla.config.schema import NORMALIZATION_MODES as MODES
 from affordvla.utils.dtypes import Fp32Buffers
 
-MODES = ("min_max", "mean_std", "identity")
 _EPS = 1e-6
 
 

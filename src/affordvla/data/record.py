@@ -1,7 +1,7 @@
 """``python -m affordvla.record task=pick_cube episodes=N [key=value ...]``: expert demos -> LeRobot v3.0.
 
 The task's scripted expert runs in ``workers`` simulator processes (the sim venv, ``make sim-venv``;
-:class:`affordvla.evaluation.workers.WorkerPool`), episode ``i`` on scene seed ``seed + i``. Finished episodes are
+:class:`affordvla.simulation.workers.WorkerPool`), episode ``i`` on scene seed ``seed + i``. Finished episodes are
 converted in episode-id order into a LeRobot codebase-v3.0 dataset:
 
 - video features ``observation.images.<view>`` (one per task camera: ``primary``, ``wrist``),
@@ -35,7 +35,6 @@ import math
 import os
 import shutil
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -50,7 +49,7 @@ from affordvla import cli
 from affordvla.config.schema import RecordConfig
 from affordvla.errors import ConfigError
 from affordvla.utils.stats import wilson_interval
-from affordvla.utils.io import atomic_write_text
+from affordvla.utils.io import atomic_folder, atomic_write_text
 
 #: Bump when the conversion (layout, columns, metadata) changes: datasets with another version regenerate.
 FORMAT_VERSION = 1
@@ -237,7 +236,7 @@ def _staging_dir(r: ResolvedRecord) -> Path:
 
 
 def _run_workers(r: ResolvedRecord, staging: Path, log: Callable[[str], None]) -> tuple[dict[int, dict], list[dict], float]:
-    from affordvla.evaluation.workers import EpisodeJob, WorkerPool
+    from affordvla.simulation.workers import EpisodeJob, WorkerPool
 
     cfg = r.cfg
     try:
@@ -394,10 +393,9 @@ def record(cfg: RecordConfig | ResolvedRecord, *, log: Callable[[str], None] | N
         raise RecordFailure(f"no episode to write: {len(finished)} finished, {len(ok)} succeeded, {len(lost)} lost"
                             + (f"; worker failures: {[f['reason'] for f in failures]}; see {staging / 'logs'}" if failures else ""))
 
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
+    # written in a fresh scratch folder beside ``out``; the old dataset is kept aside until the new one is in place
+    with atomic_folder(out, unique=True) as dest:
         t_conv = time.perf_counter()
-        dest = tmp / "dataset"
         empty = _write_dataset(r, staging, kept, dest, log)
         from affordvla.data.lerobot import LeRobotReader
 
@@ -447,11 +445,6 @@ def record(cfg: RecordConfig | ResolvedRecord, *, log: Callable[[str], None] | N
         }
         atomic_write_text(dest / RECORD_META, json.dumps(meta, indent=1) + "\n")
         os.sync()  # the mask PNGs were written without per-file fsync: flush them before the rename
-        if out.exists():  # move the old dataset aside first, so a failed rename loses nothing
-            out.rename(tmp / "previous")
-        dest.rename(out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     shutil.rmtree(staging, ignore_errors=True)
     log(f"[affordvla] wrote LeRobot v3.0 dataset {out}: {len(kept)} episodes, {frames} frames; "
         f"{steps} sim steps in {worker_wall:.1f} s ({steps / max(worker_wall, 1e-9):.1f} steps/s, "

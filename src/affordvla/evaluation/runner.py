@@ -61,7 +61,7 @@ from affordvla.evaluation.shards import MergeConfig, _merge, parse_shard, plan_d
 from affordvla.evaluation.benchmarks import benchmark_for, write_tables
 from affordvla.evaluation.summary import markdown, summarise
 from affordvla.reporting.figures import overlay_grid, write_video
-from affordvla.utils.io import atomic_write_text
+from affordvla.utils.io import atomic_path, atomic_write_text
 
 
 @dataclass
@@ -83,7 +83,7 @@ class ProtocolConfig:
 class EvalConfig(EvalEpisodes):
     checkpoint: str = cli.option(help="a .ckpt written by affordvla.fit, an exported policy folder or a DeepSpeed folder")
     task: str = cli.option("pick_cube", "sim task the workers run (set by the sim preset)")
-    venv: str = cli.option("sim", "which venv's python runs the workers (affordvla.evaluation.workers.SIM_VENVS: sim, libero, maniskill)")
+    venv: str = cli.option("sim", "which venv's python runs the workers (affordvla.simulation.workers.SIM_VENVS: sim, libero, maniskill)")
     spec: Dict[str, Any] = cli.option(help="task spec overrides (spec.KEY=VALUE)", default_factory=dict)
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
     suite: Any = cli.option(None, "suite sims (LIBERO): a suite, a list of suites, or all")
@@ -123,8 +123,11 @@ def compose_eval_config(argv: list[str]):
     return cli.parse_config(EvalConfig, argv, bases=[OmegaConf.load(presets[sim])], as_object=False)
 
 
-def validate(cfg, policy_cfg=None) -> None:
-    from affordvla.evaluation.workers import SIM_VENVS
+def check_eval_config(cfg, policy_cfg=None) -> None:
+    """An evaluate config's checks that need no simulator: counts, the protocol, the benchmark's keys,
+    the shard and the task spec; with the checkpoint's ``policy_cfg``, that its views, chunk and
+    state/action dims fit the task. Raises ConfigError."""
+    from affordvla.simulation.workers import SIM_VENVS
     from affordvla_sim.tasks import make_spec
     from affordvla_sim.worker import GRIPPER_MAPS
 
@@ -179,7 +182,7 @@ def validate(cfg, policy_cfg=None) -> None:
 def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
     from affordvla.inference.checkpoint import checkpoint_summary, is_checkpoint
     from affordvla.inference.server import server_from_checkpoint
-    from affordvla.evaluation.workers import EpisodeJob, WorkerPool, sim_python
+    from affordvla.simulation.workers import EpisodeJob, WorkerPool, sim_python
 
     t_start = time.perf_counter()
     ckpt_path = Path(cfg.checkpoint)
@@ -190,7 +193,7 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
     policy_cfg, step = checkpoint_summary(ckpt_path)
     if not cfg.protocol.views:
         cfg.protocol.views = {v: v for v in policy_cfg.data.views}
-    validate(cfg, policy_cfg)
+    check_eval_config(cfg, policy_cfg)
     bench = benchmark_for(cfg.task)
     plan = bench.plan(cfg)
     shard = parse_shard(cfg.shard)
@@ -278,9 +281,8 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
 
             (out / "overlays").mkdir(exist_ok=True)
             op = out / "overlays" / f"{ep_id:06d}.png"
-            tmp = op.with_name(f".{op.name}.tmp.png")
-            Image.fromarray(grid).save(tmp)
-            tmp.replace(op)
+            with atomic_path(op, fsync=False, suffix=".png") as tmp:  # PIL picks the format from the extension
+                Image.fromarray(grid).save(tmp)
             media["overlays"].append(str(op.relative_to(out)))
     total_s = time.perf_counter() - t_start
     report = {
@@ -322,7 +324,7 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
 
 def _evaluate(cfg) -> int:
     try:
-        validate(cfg)
+        check_eval_config(cfg)
         report = evaluate(cfg)
     except FileNotFoundError as exc:
         raise ConfigError(str(exc)) from None

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +13,7 @@ from omegaconf import DictConfig, OmegaConf
 from affordvla.config.schema import FitConfig
 from affordvla.errors import CheckpointError
 from affordvla.models.build import CHECKPOINT_KEY, EMA_KEY
+from affordvla.utils.io import atomic_folder, atomic_path
 
 log = logging.getLogger("affordvla")
 
@@ -223,8 +223,6 @@ def export_policy(checkpoint: str | Path, out: str | Path) -> Path:
     """A policy folder for serving and sharing: ``model.safetensors`` (the policy's weights, no
     pickle; tied tensors stored once) + ``affordvla.json`` (resolved config, normalisation stats,
     tokenizer fingerprint, views, step). Written to a temporary folder, then renamed."""
-    import shutil
-
     from safetensors.torch import save_file
 
     ckpt = read_checkpoint(checkpoint)
@@ -244,15 +242,9 @@ def export_policy(checkpoint: str | Path, out: str | Path) -> Path:
     meta = {**ckpt[CHECKPOINT_KEY], "global_step": int(ckpt.get("global_step", 0)), "tied": tied,
             "exported_from": str(checkpoint)}
     out = Path(out)
-    tmp = out.with_name(f".{out.name}.tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    save_file(unique, str(tmp / SAFETENSORS_FILE), metadata={"format": "affordvla-policy", "version": "1"})
-    (tmp / META_FILE).write_text(json.dumps(meta, indent=1, default=_json_default))
-    if out.exists():
-        shutil.rmtree(out)
-    tmp.rename(out)
+    with atomic_folder(out, replace=True) as tmp:  # an earlier export at ``out`` is replaced
+        save_file(unique, str(tmp / SAFETENSORS_FILE), metadata={"format": "affordvla-policy", "version": "1"})
+        (tmp / META_FILE).write_text(json.dumps(meta, indent=1, default=_json_default))
     return out
 
 
@@ -275,11 +267,10 @@ def consolidate(checkpoint_dir: str | Path, out: str | Path) -> Path:
     checkpoint_dir, out = Path(checkpoint_dir), Path(out)
     if not is_deepspeed_checkpoint(checkpoint_dir):
         raise FileNotFoundError(f"{checkpoint_dir} is not a DeepSpeed checkpoint folder (no checkpoint/mp_rank_*_model_states.pt)")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    # a temporary name of its own: several processes (evaluation array tasks, servers) may
-    # consolidate one folder at once; each writes its own file and the last rename wins
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.{os.urandom(4).hex()}.tmp")
-    try:
+    # a temporary name of its own (random, created exclusively): several processes (evaluation
+    # array tasks, servers) may consolidate one folder at once; each writes its own file and the
+    # last rename wins. No fsync: the file can be rebuilt from the folder.
+    with atomic_path(out, fsync=False) as tmp:
         convert_zero_checkpoint_to_fp32_state_dict(str(checkpoint_dir), str(tmp))
         # the converter keeps DeepSpeed's own bookkeeping (a pickled engine config); drop it so the
         # file loads with weights_only, and drop the sharded optimizer references
@@ -289,9 +280,5 @@ def consolidate(checkpoint_dir: str | Path, out: str | Path) -> Path:
                                                            "shared_params", "frozen_param_fragments")}
         keep["consolidated_from"] = str(checkpoint_dir)
         torch.save(keep, str(tmp))
-        os.replace(tmp, out)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     log.info("consolidated %s -> %s", checkpoint_dir, out)
     return out

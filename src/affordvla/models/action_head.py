@@ -30,6 +30,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from affordvla.config.checks import check_action_head
+from affordvla.config.schema import ACTION_HEAD_BLOCKS, ActionHeadConfig
 from affordvla.models.invariance import per_sample
 
 __all__ = ["FlowMatchingActionHead"]
@@ -87,6 +89,8 @@ class _GrootBlock(nn.Module):
     ``LN(x) * (1 + scale) + shift`` with ``(scale, shift) = Linear(SiLU(t_emb))`` and no gates; the
     feed-forward's pre-norm is a plain LayerNorm; both residuals are ungated."""
 
+    name = "groot"
+
     def __init__(self, dim: int, num_heads: int, dropout: float, cross_attention: bool) -> None:
         super().__init__()
         self.cross_attention = cross_attention
@@ -106,6 +110,8 @@ class _GrootBlock(nn.Module):
 class _DiTBlock(nn.Module):
     """AdaLN-Zero DiT block (the DiT paper's; ``action_head.block=adaln_zero``): shift, scale and a
     zero-initialised gate for both the attention and the MLP, so the block starts as identity."""
+
+    name = "adaln_zero"
 
     def __init__(self, dim: int, num_heads: int, dropout: float, cross_attention: bool) -> None:
         super().__init__()
@@ -131,8 +137,11 @@ class _DiTBlock(nn.Module):
         return x + gate2 * self.mlp(h)
 
 
-#: DiT block forms: ``groot`` (GR00T's, the paper's; the default), ``adaln_zero`` (DiT paper's)
-BLOCKS = {"groot": _GrootBlock, "adaln_zero": _DiTBlock}
+#: DiT block forms by name (action_head.block; the names are ACTION_HEAD_BLOCKS): ``groot``
+#: (GR00T's, the paper's; the default), ``adaln_zero`` (DiT paper's)
+BLOCKS = {cls.name: cls for cls in (_GrootBlock, _DiTBlock)}
+if set(BLOCKS) != set(ACTION_HEAD_BLOCKS):
+    raise ImportError(f"action-head blocks {sorted(BLOCKS)} != affordvla.config.schema.ACTION_HEAD_BLOCKS {ACTION_HEAD_BLOCKS}")
 
 
 class FlowMatchingActionHead(nn.Module):
@@ -143,74 +152,31 @@ class FlowMatchingActionHead(nn.Module):
     ``[B, chunk_size, action_dim]``.
     """
 
-    def __init__(
-        self,
-        *,
-        cond_dim: int,
-        state_dim: int,
-        action_dim: int,
-        chunk_size: int,
-        hidden_dim: int = 768,
-        num_layers: int = 16,
-        num_heads: int = 12,
-        output_dim: int = 1024,
-        num_future_tokens: int = 32,
-        num_inference_steps: int = 4,
-        repeated_diffusion_steps: int = 4,
-        noise_beta_alpha: float = 1.5,
-        noise_beta_beta: float = 1.0,
-        noise_s: float = 0.999,
-        num_timestep_buckets: int = 1000,
-        dropout: float = 0.0,
-        block: str = "groot",
-    ) -> None:
+    def __init__(self, cfg: ActionHeadConfig, *, cond_dim: int) -> None:
+        """``cfg``: the ``action_head`` section (an :class:`ActionHeadConfig` or the composed
+        config's node; every field is read from it, checked by
+        :func:`affordvla.config.checks.check_action_head`); ``cond_dim``: the width of ``Z_t``."""
         super().__init__()
-        if block not in BLOCKS:
-            raise ValueError(f"block={block!r}; valid: {sorted(BLOCKS)}")
-        for name, value in (
-            ("cond_dim", cond_dim),
-            ("state_dim", state_dim),
-            ("action_dim", action_dim),
-            ("chunk_size", chunk_size),
-            ("hidden_dim", hidden_dim),
-            ("num_layers", num_layers),
-            ("num_heads", num_heads),
-            ("output_dim", output_dim),
-            ("num_inference_steps", num_inference_steps),
-            ("repeated_diffusion_steps", repeated_diffusion_steps),
-            ("num_timestep_buckets", num_timestep_buckets),
-        ):
-            if int(value) < 1:
-                raise ValueError(f"{name} must be >= 1, got {value}")
-        if num_future_tokens < 0:
-            raise ValueError(f"num_future_tokens must be >= 0, got {num_future_tokens}")
-        if hidden_dim % num_heads != 0:
-            raise ValueError(f"hidden_dim ({hidden_dim}) must be divisible by num_heads ({num_heads})")
-        if noise_beta_alpha <= 0 or noise_beta_beta <= 0:
-            raise ValueError(
-                f"noise_beta_alpha and noise_beta_beta must be > 0, got {noise_beta_alpha}, {noise_beta_beta}"
-            )
-        if not 0.0 < noise_s <= 1.0:
-            raise ValueError(f"noise_s must be in (0, 1], got {noise_s}")
-        if not 0.0 <= dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {dropout}")
-
+        check_action_head(cfg)
+        if int(cond_dim) < 1:
+            raise ValueError(f"cond_dim must be >= 1, got {cond_dim}")
         self.cond_dim = cond_dim
-        self.state_dim = state_dim
-        self.action_dim = action_dim
-        self.chunk_size = chunk_size
-        self.hidden_dim = hidden_dim
-        self.num_layers = num_layers
-        self.num_heads = num_heads
-        self.output_dim = output_dim
-        self.num_future_tokens = num_future_tokens
-        self.num_inference_steps = num_inference_steps
-        self.repeated_diffusion_steps = repeated_diffusion_steps
-        self.noise_beta_alpha = float(noise_beta_alpha)
-        self.noise_beta_beta = float(noise_beta_beta)
-        self.noise_s = float(noise_s)
-        self.num_timestep_buckets = num_timestep_buckets
-        self.block = block
+        self.state_dim = state_dim = int(cfg.state_dim)
+        self.action_dim = action_dim = int(cfg.action_dim)
+        self.chunk_size = chunk_size = int(cfg.chunk_size)
+        self.hidden_dim = hidden_dim = int(cfg.hidden_dim)
+        self.num_layers = num_layers = int(cfg.num_layers)
+        self.num_heads = num_heads = int(cfg.num_heads)
+        self.output_dim = output_dim = int(cfg.output_dim)
+        self.num_future_tokens = num_future_tokens = int(cfg.num_future_tokens)
+        self.num_inference_steps = int(cfg.num_inference_steps)
+        self.repeated_diffusion_steps = int(cfg.repeated_diffusion_steps)
+        self.noise_beta_alpha = float(cfg.noise_beta_alpha)
+        self.noise_beta_beta = float(cfg.noise_beta_beta)
+        self.noise_s = float(cfg.noise_s)
+        self.num_timestep_buckets = int(cfg.num_timestep_buckets)
+        self.block = block = str(cfg.block)
+        dropout = float(cfg.dropout)
 
         # Condition Z_t: LayerNorm + projection, once per forward.
         self.cond_norm = nn.LayerNorm(cond_dim)

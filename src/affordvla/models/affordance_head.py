@@ -14,6 +14,9 @@ import math
 import torch
 from torch import Tensor, nn
 
+from affordvla.config.checks import check_affordance_head
+from affordvla.config.schema import AffordanceHeadConfig
+
 __all__ = ["sincos_2d_position_embedding", "TwoWayAffordanceDecoder"]
 
 
@@ -97,23 +100,13 @@ class TwoWayAffordanceDecoder(nn.Module):
     the state_dict), so it follows whatever device/dtype the patch tokens have.
     """
 
-    def __init__(
-        self,
-        *,
-        query_dim: int,
-        patch_dim: int,
-        dim: int = 256,
-        num_layers: int = 2,
-        num_heads: int = 8,
-        mlp_dim: int = 1024,
-    ) -> None:
+    def __init__(self, cfg: AffordanceHeadConfig, *, query_dim: int, patch_dim: int) -> None:
+        """``cfg``: the ``affordance_head`` section (``dim``, ``num_layers``, ``num_heads``,
+        ``mlp_dim``; checked by :func:`affordvla.config.checks.check_affordance_head`; its
+        ``num_queries`` is the backbone's); ``query_dim`` / ``patch_dim``: the widths of A_t / P_t."""
         super().__init__()
-        if dim % 4 != 0:
-            raise ValueError(f"dim must be divisible by 4 for the 2D sin-cos embedding, got {dim}")
-        if dim % num_heads != 0:
-            raise ValueError(f"dim ({dim}) must be divisible by num_heads ({num_heads})")
-        if num_layers < 0:
-            raise ValueError(f"num_layers must be >= 0, got {num_layers}")
+        check_affordance_head(cfg)
+        dim, num_layers, num_heads, mlp_dim = int(cfg.dim), int(cfg.num_layers), int(cfg.num_heads), int(cfg.mlp_dim)
         self.query_dim = query_dim
         self.patch_dim = patch_dim
         self.dim = dim

@@ -133,6 +133,9 @@ class Qwen3VLBackbone(nn.Module):
         self.vision = vision
         self.num_views = num_views
         self.num_aff_queries = num_aff_queries
+        #: ids of the parameters never trained (LoRA base weights, a frozen vision encoder): set by
+        #: :meth:`freeze`; the policy leaves them out of every parameter group
+        self.always_frozen_ids: set[int] = set()
         self.ids = special_token_ids(tokenizer)
         self.llm_dim = model.config.text_config.hidden_size
         self.vis_dim = vcfg.hidden_size
@@ -153,6 +156,12 @@ class Qwen3VLBackbone(nn.Module):
         self._prefix = tokenizer(f"{IM_START}user\n", add_special_tokens=False).input_ids
         self._suffix = tokenizer(f"{IM_END}\n{IM_START}assistant\n", add_special_tokens=False).input_ids
         self._token_cache: dict[str, list[int]] = {}  # instruction -> token ids (instructions repeat)
+
+    def freeze(self, params: Sequence[nn.Parameter]) -> None:
+        """Never train ``params`` (requires_grad off, listed in :attr:`always_frozen_ids`)."""
+        for p in params:
+            p.requires_grad_(False)
+        self.always_frozen_ids.update(id(p) for p in params)
 
     def _capture_pre_merger(self, module: nn.Module, args: tuple) -> None:
         self._captured = args[0]

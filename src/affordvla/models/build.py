@@ -9,6 +9,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from affordvla.config.schema import BACKBONE_DTYPES
 from affordvla.errors import ConfigError
 from affordvla.data.normalize import Normalizer
 from affordvla.models.action_head import FlowMatchingActionHead
@@ -16,11 +17,12 @@ from affordvla.models.affordance_head import TwoWayAffordanceDecoder
 from affordvla.models.affordance_source import build_affordance_source
 from affordvla.models.backbone import Qwen3VLBackbone, build_qwen3vl_config, load_qwen3vl_local
 from affordvla.models.policy import AffordVLAPolicy
-from affordvla.models.pooling import AffordanceEmbedder, pooling_from_config
+from affordvla.models.pooling import AffordanceEmbedder
 from affordvla.models.vision_input import VisionInputSpec, check_processor_config
 from affordvla.models.tokenizer import build_offline_tokenizer, load_local_tokenizer, special_token_ids, tokenizer_fingerprint
 
-_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+#: backbone.dtype -> the torch dtype of the same name
+_DTYPES = {name: getattr(torch, name) for name in BACKBONE_DTYPES}
 
 
 def build_backbone(cfg: DictConfig, num_aff_queries: int) -> Qwen3VLBackbone:
@@ -54,9 +56,7 @@ def build_backbone(cfg: DictConfig, num_aff_queries: int) -> Qwen3VLBackbone:
         always_frozen += [p for n, p in backbone.model.named_parameters() if "lora_" not in n]
     if bb.freeze_vision_encoder:
         always_frozen += list(backbone.visual.parameters())
-    for p in always_frozen:
-        p.requires_grad_(False)
-    backbone.always_frozen_ids = {id(p) for p in always_frozen}
+    backbone.freeze(always_frozen)
     return backbone
 
 
@@ -67,37 +67,13 @@ def build_policy(cfg: DictConfig, stats: dict[str, Any]) -> AffordVLAPolicy:
     backbone = build_backbone(cfg, k_aff)
     head = None
     if source.has_head:
-        h = cfg.affordance_head
-        head = TwoWayAffordanceDecoder(
-            query_dim=backbone.llm_dim, patch_dim=backbone.vis_dim, dim=h.dim, num_layers=h.num_layers, num_heads=h.num_heads, mlp_dim=h.mlp_dim
-        )
+        head = TwoWayAffordanceDecoder(cfg.affordance_head, query_dim=backbone.llm_dim, patch_dim=backbone.vis_dim)
     embedder = None
     if source.conditions_action:
-        p = cfg.pooling
-        embedder = AffordanceEmbedder(pooling=pooling_from_config(p), vis_dim=backbone.vis_dim,
-                                      llm_dim=backbone.llm_dim, grid=backbone.vision.grid,
-                                      position_frequencies=p.position_frequencies,
-                                      position_weights=p.position_weights)
+        embedder = AffordanceEmbedder(cfg.pooling, vis_dim=backbone.vis_dim, llm_dim=backbone.llm_dim,
+                                      grid=backbone.vision.grid)
     ah = cfg.action_head
-    action_head = FlowMatchingActionHead(
-        cond_dim=backbone.llm_dim,
-        state_dim=ah.state_dim,
-        action_dim=ah.action_dim,
-        chunk_size=ah.chunk_size,
-        hidden_dim=ah.hidden_dim,
-        num_layers=ah.num_layers,
-        num_heads=ah.num_heads,
-        output_dim=ah.output_dim,
-        num_future_tokens=ah.num_future_tokens,
-        num_inference_steps=ah.num_inference_steps,
-        repeated_diffusion_steps=ah.repeated_diffusion_steps,
-        noise_beta_alpha=ah.noise_beta_alpha,
-        noise_beta_beta=ah.noise_beta_beta,
-        noise_s=ah.noise_s,
-        num_timestep_buckets=ah.num_timestep_buckets,
-        dropout=ah.dropout,
-        block=ah.block,
-    )
+    action_head = FlowMatchingActionHead(ah, cond_dim=backbone.llm_dim)
     normalizer = Normalizer.from_stats(stats, cfg.data.normalization)
     if normalizer.action.dim != ah.action_dim or normalizer.state.dim != ah.state_dim:
         raise ValueError(

@@ -2,8 +2,8 @@
 
 A Linear on ``[B, C]`` (one vector per sample) is one GEMM with M = B; CPU BLAS picks other
 kernels, and another summation order, for M = 1 than for M = 5, so a request's result would
-depend in its last bits on which requests shared its batch. Inside :func:`batch_invariant(n)`,
-the layers that read a few rows per sample (the action head's time and state encoders and AdaLN
+depend in its last bits on which requests shared its batch. Inside :func:`batch_invariant` (n
+requests), the layers that read a few rows per sample (the action head's time and state encoders and AdaLN
 projections, the affordance head's query path and mask MLP, ``W_aff``) run once per request on
 that request's rows: the lone request's call exactly. Token-level layers (M = tokens x B, tens
 to hundreds of rows) already agree, and stay batched. Outside the context, and for n = 1,

@@ -1,7 +1,7 @@
 """AffordVLAPolicy: backbone -> (<AFF> states, patches) -> affordance head -> pooling -> action head.
 
-The policy receives built parts (see :mod:`affordvla.build`); which affordance pathway runs is
-decided by its :class:`~affordvla.models.affordance_source.AffordanceSource`. Batches are plain
+The policy receives built parts (see :mod:`affordvla.models.build`); which affordance pathway runs
+is decided by its :class:`~affordvla.models.affordance_source.AffordanceSource`. Batches are plain
 dicts (see :mod:`affordvla.data.batch`): ``images`` [B, V, 3, H, W] uint8, ``instruction`` list of
 B str, ``state`` [B, S], ``actions`` [B, H, D], ``action_mask`` [B, H], ``masks`` /
 ``external_masks`` [B, V, H_img, W_img], ``mask_valid`` [B, V]. States and actions arrive in the
@@ -25,7 +25,7 @@ from affordvla.models.backbone import BackboneOutput, Qwen3VLBackbone
 from affordvla.models.invariance import per_sample
 from affordvla.models.pooling import AffordanceEmbedder
 
-POOL_WITH = ("gt", "predicted")
+from affordvla.config.schema import POOL_WITH
 
 
 @dataclass
@@ -79,7 +79,7 @@ class AffordVLAPolicy(nn.Module):
         ``affordance_head``, ``aff_queries``."""
         groups: dict[str, list[nn.Parameter]] = {"vlm": [], "action_head": [], "w_aff": [], "affordance_head": [], "aff_queries": []}
         # parameters never trained (LoRA base weights, a frozen vision encoder) belong to no group
-        seen: set[int] = set(getattr(self.backbone, "always_frozen_ids", ()))
+        seen: set[int] = set(self.backbone.always_frozen_ids)
 
         def add(name: str, params) -> None:
             for p in params:
@@ -87,7 +87,7 @@ class AffordVLAPolicy(nn.Module):
                     seen.add(id(p))
                     groups[name].append(p)
 
-        if hasattr(self.backbone, "aff_queries"):
+        if self.backbone.num_aff_queries > 0:
             add("aff_queries", [self.backbone.aff_queries, self.backbone.view_embed])
         add("vlm", self.backbone.model.parameters())
         add("action_head", self.action_head.parameters())

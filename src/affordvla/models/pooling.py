@@ -11,11 +11,14 @@ True for that row. Outputs are therefore never NaN.
 
 Logits/masks may be given flat ``[B, N]`` or as a grid ``[B, gh, gw]`` (flattened in raster
 order).
+
+Every strategy and the embedder take the ``pooling`` section (a
+:class:`~affordvla.config.schema.PoolingConfig` or the composed config's node) and read their keys
+from it; :func:`build_pooling` checks the section once (:func:`affordvla.config.checks.check_pooling`).
 """
 
 from __future__ import annotations
 
-import inspect
 from dataclasses import dataclass
 from typing import Any
 
@@ -23,13 +26,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from affordvla.config.checks import check_pooling
+from affordvla.config.schema import PoolingConfig
 from affordvla.models.invariance import per_sample
 from affordvla.registry import Registry
 from affordvla.utils.dtypes import Fp32Buffers
 
 __all__ = [
     "POOLING",
-    "pooling_from_config",
     "PoolingOutput",
     "MaskPooling",
     "HardRegionPooling",
@@ -40,8 +44,6 @@ __all__ = [
 ]
 
 POOLING: Registry["MaskPooling"] = Registry("pooling strategy")
-#: what the position features' centroid averages (AffordanceEmbedder)
-POSITION_WEIGHTS = ("selection", "mask")
 
 
 @dataclass
@@ -89,7 +91,9 @@ def _region_mean(features: Tensor, selected: Tensor) -> PoolingOutput:
 class MaskPooling(nn.Module):
     """Base class: pools P_t ``[B, N, C]`` to ``[B, C]`` with predicted logits G_t or a given mask.
 
-    ``differentiable`` says whether gradients reach the logits G_t.
+    ``differentiable`` says whether gradients reach the logits G_t. A strategy's ``__init__`` takes
+    the pooling section and reads the keys it uses (a new strategy declares them in PoolingConfig
+    and checks them in :func:`affordvla.config.checks.check_pooling`).
     """
 
     differentiable: bool = False
@@ -119,11 +123,9 @@ class HardRegionPooling(MaskPooling):
 
     differentiable = False
 
-    def __init__(self, threshold: float = 0.5) -> None:
+    def __init__(self, cfg: PoolingConfig) -> None:
         super().__init__()
-        if not 0.0 < threshold < 1.0:
-            raise ValueError(f"threshold must be in (0, 1), got {threshold}")
-        self.threshold = float(threshold)
+        self.threshold = float(cfg.threshold)
 
     def forward(self, features: Tensor, logits: Tensor) -> PoolingOutput:
         logits = _check_inputs(features, logits, "logits")
@@ -143,18 +145,11 @@ class DenseSoftPooling(MaskPooling):
     """
 
     differentiable = True
-    NORMALIZATIONS = ("sigmoid", "softmax")
 
-    def __init__(self, normalization: str = "sigmoid", tau: float = 1.0) -> None:
+    def __init__(self, cfg: PoolingConfig) -> None:
         super().__init__()
-        if normalization not in self.NORMALIZATIONS:
-            raise ValueError(
-                f"unknown normalization {normalization!r}; valid values: {', '.join(self.NORMALIZATIONS)}"
-            )
-        if tau <= 0:
-            raise ValueError(f"tau must be > 0, got {tau}")
-        self.normalization = normalization
-        self.tau = float(tau)
+        self.normalization = str(cfg.normalization)
+        self.tau = float(cfg.tau)
 
     def forward(self, features: Tensor, logits: Tensor) -> PoolingOutput:
         logits = _check_inputs(features, logits, "logits")
@@ -185,14 +180,10 @@ class TopKStraightThroughPooling(MaskPooling):
 
     differentiable = True
 
-    def __init__(self, k: int = 16, tau: float = 1.0) -> None:
+    def __init__(self, cfg: PoolingConfig) -> None:
         super().__init__()
-        if int(k) != k or k < 1:
-            raise ValueError(f"k must be a positive integer, got {k}")
-        if tau <= 0:
-            raise ValueError(f"tau must be > 0, got {tau}")
-        self.k = int(k)
-        self.tau = float(tau)
+        self.k = int(cfg.k)
+        self.tau = float(cfg.tau)
 
     def forward(self, features: Tensor, logits: Tensor) -> PoolingOutput:
         logits = _check_inputs(features, logits, "logits")
@@ -217,7 +208,8 @@ class TopKStraightThroughPooling(MaskPooling):
 
 
 class AffordanceEmbedder(Fp32Buffers):
-    """Pooling + W_aff: (P_t [B, N, C_vis], G_t or mask [B, N]) -> r_t [B, C_llm].
+    """Pooling + W_aff: (P_t [B, N, C_vis], G_t or mask [B, N]) -> r_t [B, C_llm]; the pooling
+    section ``cfg`` gives the strategy (:func:`build_pooling`) and the position keys.
 
     ``position_frequencies > 0`` (an extension; the paper's setting is 0) also gives W_aff where
     the selection lies: the centroid of the pooling weights on the patch ``grid`` (row, column in
@@ -230,19 +222,14 @@ class AffordanceEmbedder(Fp32Buffers):
     sigmoid(G_t), or the given coverage mask, normalised; detached). The mask's per-patch coverage
     places the target to a fraction of a patch, which the hard selection cannot."""
 
-    def __init__(self, *, pooling: MaskPooling, vis_dim: int, llm_dim: int,
-                 grid: tuple[int, int] | None = None, position_frequencies: int = 0,
-                 position_weights: str = "selection") -> None:
+    def __init__(self, cfg: PoolingConfig, *, vis_dim: int, llm_dim: int, grid: tuple[int, int] | None = None) -> None:
         super().__init__()
-        if position_weights not in POSITION_WEIGHTS:
-            raise ValueError(f"position_weights={position_weights!r}; valid: {POSITION_WEIGHTS}")
-        self.position_weights = position_weights
-        if position_frequencies < 0:
-            raise ValueError(f"position_frequencies must be >= 0, got {position_frequencies}")
-        if position_frequencies and grid is None:
-            raise ValueError("position_frequencies > 0 needs the patch grid")
+        pooling = build_pooling(cfg)
+        self.position_weights = str(cfg.position_weights)
+        if cfg.position_frequencies and grid is None:
+            raise ValueError("pooling.position_frequencies > 0 needs the patch grid")
         self.pooling = pooling
-        self.position_frequencies = int(position_frequencies)
+        self.position_frequencies = int(cfg.position_frequencies)
         self.w_aff = nn.Linear(vis_dim + 4 * self.position_frequencies, llm_dim)
         if self.position_frequencies:
             gh, gw = grid
@@ -281,19 +268,9 @@ class AffordanceEmbedder(Fp32Buffers):
         return self._embed(out, mask.float() if self.position_weights == "mask" else None), out
 
 
-def build_pooling(name: str, **kwargs) -> MaskPooling:
-    """Instantiate the pooling strategy registered as ``name`` (KeyError lists valid names)."""
-    cls = POOLING.get(name)
-    try:
-        inspect.signature(cls).bind(**kwargs)
-    except TypeError as exc:
-        raise TypeError(f"invalid arguments for pooling strategy {name!r} ({cls.__name__}): {exc}") from None
-    return cls(**kwargs)
-
-
-def pooling_from_config(cfg: Any) -> MaskPooling:
-    """The strategy ``cfg.name`` with the ``pooling.*`` keys its constructor takes (by parameter
-    name: a new strategy declares its keys in its ``__init__`` and in PoolingConfig, nothing else)."""
+def build_pooling(cfg: PoolingConfig) -> MaskPooling:
+    """The strategy registered as ``cfg.name`` (KeyError lists valid names), given the section after
+    :func:`affordvla.config.checks.check_pooling`."""
     cls = POOLING.get(cfg.name)
-    params = [n for n in inspect.signature(cls).parameters if n != "self"]
-    return build_pooling(cfg.name, **{n: cfg[n] for n in params if n in cfg})
+    check_pooling(cfg)
+    return cls(cfg)

@@ -130,8 +130,9 @@ def qwen_image_processor_class():
 def build_image_processor(spec: VisionInputSpec):
     """transformers' Qwen-VL image processor configured like ``spec`` (built offline).
 
-    Saved next to a model by :meth:`Qwen3VLBackbone.save_pretrained`, so a saved folder is a
-    complete local Qwen3-VL snapshot; training itself uses the batched torch path above.
+    Saved next to a model by :meth:`~affordvla.models.backbone.Qwen3VLBackbone.save_pretrained`,
+    so a saved folder is a complete local Qwen3-VL snapshot; training itself uses the batched torch
+    path above.
     """
     pixels = spec.resize_to[0] * spec.resize_to[1]
     return qwen_image_processor_class()(

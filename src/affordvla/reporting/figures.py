@@ -10,14 +10,16 @@ from pathlib import Path
 
 import numpy as np
 
+from affordvla.utils.io import atomic_path
+
 
 # ---- outputs ---------------------------------------------------------------------------------
 def write_video(path: Path, frames: np.ndarray, fps: int) -> None:
     import av
 
-    tmp = path.with_name(f".{path.stem}.tmp.mp4")
     h, w = frames.shape[1] // 2 * 2, frames.shape[2] // 2 * 2
-    with av.open(str(tmp), "w") as container:
+    # PyAV picks the container from the extension: the temporary name keeps ``.mp4``
+    with atomic_path(path, fsync=False, suffix=".mp4") as tmp, av.open(str(tmp), "w") as container:
         stream = container.add_stream("libx264", rate=fps)
         stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
         stream.options = {"crf": "20"}
@@ -26,7 +28,6 @@ def write_video(path: Path, frames: np.ndarray, fps: int) -> None:
                 container.mux(pkt)
         for pkt in stream.encode():
             container.mux(pkt)
-    tmp.replace(path)
 
 
 def overlay(image: np.ndarray, probs: np.ndarray | None, selected: np.ndarray | None) -> np.ndarray:
@@ -123,10 +124,9 @@ def plot_losses(series: dict, stages: list[dict], path: Path) -> bool:
         ax2.set_title("held-out mask IoU")
         ax2.legend(fontsize=8)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
+    with atomic_path(path, fsync=False, suffix=".png") as tmp:  # savefig picks the format from the extension
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
-    tmp.replace(path)
     return True
 
 
@@ -188,7 +188,6 @@ def mp4_to_gif(mp4: Path, gif: Path, max_frames: int = 80, fps: int = 10) -> boo
         return False
     step = max(1, math.ceil(len(frames) / max_frames))
     imgs = [Image.fromarray(f) for f in frames[::step]]
-    tmp = gif.with_name(f".{gif.name}.tmp.gif")
-    imgs[0].save(tmp, save_all=True, append_images=imgs[1:], duration=int(1000 * step / fps), loop=0)
-    tmp.replace(gif)
+    with atomic_path(gif, fsync=False, suffix=".gif") as tmp:  # PIL picks the format from the extension
+        imgs[0].save(tmp, save_all=True, append_images=imgs[1:], duration=int(1000 * step / fps), loop=0)
     return True

@@ -17,7 +17,7 @@ from pathlib import Path
 
 
 from affordvla.reporting.figures import mask_grid, mp4_to_gif, plot_losses, read_metrics_csv
-from affordvla.utils.io import atomic_write_text
+from affordvla.utils.io import atomic_path, atomic_write_text
 
 
 def _pct(x: float | None) -> str:
@@ -44,9 +44,9 @@ def write_report(run_dir: str | Path, *, final_metrics: dict[str, float], stages
         if grid is not None:
             from PIL import Image
 
-            tmp = rep / ".masks.tmp.png"
-            Image.fromarray(grid).resize((grid.shape[1] * 2, grid.shape[0] * 2), Image.NEAREST).save(tmp)
-            tmp.replace(rep / "masks.png")
+            big = Image.fromarray(grid).resize((grid.shape[1] * 2, grid.shape[0] * 2), Image.NEAREST)
+            with atomic_path(rep / "masks.png", fsync=False, suffix=".png") as tmp:  # PIL: format from the extension
+                big.save(tmp)
             files["masks"] = "masks.png"
     if sim_result is not None:
         eval_dir = Path(sim_result.get("out") or "")

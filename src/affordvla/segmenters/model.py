@@ -18,17 +18,15 @@ it on (image, instruction, mask) triples, e.g. from ``SyntheticAffordanceDataset
 
 from __future__ import annotations
 
-import os
-import shutil
-import tempfile
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from affordvla.segmenters.base import FrameContext, Segmenter
+from affordvla.utils.io import atomic_merge
 
 FAMILIES = ("auto", "clipseg", "semantic")
 CLIP_MEAN = [0.48145466, 0.4578275, 0.40821073]
@@ -185,21 +183,6 @@ class ModelSegmenter(Segmenter):
 
 
 # ------------------------------------------------------------------------------- tiny CLIPSeg
-def _save_into(path: Path, save: Callable[[Path], None]) -> None:
-    """Run ``save(tmp_dir)`` then move each file into ``path`` with an atomic rename."""
-    path.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=path, prefix=".save."))
-    try:
-        save(tmp)
-        for src in sorted(tmp.rglob("*")):
-            if src.is_file():
-                dst = path / src.relative_to(tmp)
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                os.replace(src, dst)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-
-
 def _tiny_clipseg_tokenizer(max_length: int):
     from tokenizers import processors
 
@@ -254,12 +237,10 @@ def build_tiny_clipseg(path: str | Path, seed: int = 0, *, image_size: int = 64,
     processor = ViTImageProcessor(do_resize=True, size={"height": image_size, "width": image_size},
                                   do_rescale=True, do_normalize=True, image_mean=CLIP_MEAN, image_std=CLIP_STD)
 
-    def save(tmp: Path) -> None:
+    with atomic_merge(path) as tmp:  # each file is renamed into ``path`` once all are written
         model.save_pretrained(tmp)
         tok.save_pretrained(tmp)
         processor.save_pretrained(tmp)
-
-    _save_into(path, save)
     return path
 
 
@@ -337,7 +318,8 @@ def train_tiny_clipseg(path: str | Path, dataset: Any, steps: int = 300, *, batc
         losses.append(float(loss.detach()))
     model.eval()
     tenth = max(1, len(losses) // 10)
-    _save_into(Path(path), lambda tmp: model.save_pretrained(tmp))
+    with atomic_merge(path) as tmp:  # the tokenizer and image processor files in ``path`` are kept
+        model.save_pretrained(tmp)
     return {"loss_first": float(np.mean(losses[:tenth])) if losses else float("nan"),
             "loss_last": float(np.mean(losses[-tenth:])) if losses else float("nan")}
 

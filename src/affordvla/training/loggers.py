@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import csv
-import os
+from io import StringIO
 from pathlib import Path
 
 from lightning.pytorch.loggers import CSVLogger
 from lightning.pytorch.loggers.csv_logs import ExperimentWriter
 from lightning.pytorch.loggers.logger import rank_zero_experiment
+
+from affordvla.utils.io import atomic_write_text
 
 
 class _ContinuingWriter(ExperimentWriter):
@@ -40,12 +42,11 @@ class _ContinuingWriter(ExperimentWriter):
             reader = csv.DictReader(fh)
             keys = list(reader.fieldnames or [])
             rows = [r for r in reader if self._keep(r)]
-        tmp = path.with_name(f".{path.name}.tmp")
-        with open(tmp, "w", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=keys)
-            writer.writeheader()
-            writer.writerows(rows)
-        os.replace(tmp, path)
+        text = StringIO(newline="")
+        writer = csv.DictWriter(text, fieldnames=keys)
+        writer.writeheader()
+        writer.writerows(rows)
+        atomic_write_text(path, text.getvalue(), fsync=False)
         self.metrics_keys = sorted(keys)
         if keys != self.metrics_keys:  # our writer keeps the header sorted; match it for later appends
             self._rewrite_with_new_header(self.metrics_keys)

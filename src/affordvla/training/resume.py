@@ -13,9 +13,7 @@ while saving leaves the previous checkpoint usable. Checkpoints are loaded with 
 from __future__ import annotations
 
 import logging
-import os
 import random
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +22,8 @@ import numpy as np
 import torch
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.plugins.io import TorchCheckpointIO
+
+from affordvla.utils.io import atomic_torch_save
 
 log = logging.getLogger("affordvla")
 
@@ -178,29 +178,8 @@ class AtomicCheckpointIO(TorchCheckpointIO):
     def save_checkpoint(self, checkpoint: dict[str, Any], path, storage_options: Any | None = None) -> None:
         if storage_options is not None:
             raise TypeError(f"AtomicCheckpointIO does not take storage_options (got {storage_options!r})")
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                torch.save(checkpoint, fh)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            try:
-                os.unlink(tmp)
-            except FileNotFoundError:
-                pass
-            raise
-        try:  # make the rename itself durable
-            dfd = os.open(str(path.parent), os.O_RDONLY)
-            try:
-                os.fsync(dfd)
-            finally:
-                os.close(dfd)
-        except OSError:
-            pass
+        # 0600 like the mkstemp file it always was; the folder is fsynced too: the rename is durable
+        atomic_torch_save(checkpoint, path, fsync=True, fsync_dir=True, mode=0o600)
 
     def load_checkpoint(self, path, map_location: Any = None, weights_only: bool | None = None) -> dict[str, Any]:
         return super().load_checkpoint(path, map_location=map_location or "cpu",
@@ -236,8 +215,9 @@ __all__ = ["ExactResume", "StepCheckpoint", "AtomicCheckpointIO", "capture_rng",
            "RNG_KEY", "RUN_KEY"]
 
 
-#: what an interrupted save leaves beside its target: AtomicCheckpointIO's ``.<name>.<random>.tmp``
-#: files and the DeepSpeed strategy's ``.<name>.tmp`` folders
+#: what an interrupted save leaves beside its target: the ``.<name>.<random>.tmp`` files of
+#: AtomicCheckpointIO and of consolidation (affordvla.utils.io's temporary names) and the DeepSpeed
+#: strategy's ``.<name>.tmp`` folders
 STALE_PATTERNS = (".*.ckpt.*.tmp", ".*.ckpt.tmp")
 
 

@@ -10,10 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from affordvla.config.schema import ScheduleConfig
-
-FREEZABLE = ("vlm", "action_head", "w_aff", "affordance_head", "aff_queries")
-POOL_WITH = ("gt", "predicted")
+from affordvla.config.schema import FREEZABLE, POOL_WITH, ScheduleConfig
 
 
 @dataclass(frozen=True)

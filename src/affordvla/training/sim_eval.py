@@ -25,10 +25,10 @@ running and queued evaluation is waited for (each up to its ``timeout_s``), so t
 logged. When training dies with an exception, running evaluations are still waited for (unless
 it was Ctrl-C / SIGTERM, which kill them at once) and queued ones are recorded as ``skipped``.
 
-Each evaluator runs in its own session (process group) under a tiny guard process that kills the
-whole group if the training process disappears (even by SIGKILL). Timeouts, teardown and the
-interpreter's exit kill the whole group (SIGTERM, then SIGKILL), so sim workers the evaluator
-started do not outlive it.
+Each evaluator runs in its own session (process group) under a tiny guard process
+(:func:`affordvla.utils.proc.guard`) that kills the whole group if the training process
+disappears (even by SIGKILL). Timeouts, teardown and the interpreter's exit kill the whole group
+(SIGTERM, then SIGKILL), so sim workers the evaluator started do not outlive it.
 
 ``state_dict`` records the steps already evaluated and those still pending; a run resumed from a
 checkpoint does not evaluate a step twice, and re-queues pending ones whose checkpoint file still
@@ -37,7 +37,6 @@ exists (unless ``results.jsonl`` of the earlier run already has their outcome).
 
 from __future__ import annotations
 
-import atexit
 import json
 import logging
 import math
@@ -46,7 +45,6 @@ import re
 import shutil
 import subprocess
 import sys
-import threading
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -55,7 +53,7 @@ from typing import Any, Iterable, Sequence
 
 import lightning as L
 
-from affordvla.utils.proc import kill_process_group
+from affordvla.utils.proc import forget_at_exit, guarded_argv, kill_at_exit, kill_process_group, open_log, spawn, tail
 
 log = logging.getLogger("affordvla.sim_eval")
 
@@ -68,6 +66,7 @@ STATUSES = ("ok", "failed", "timeout", "aborted", "skipped")
 FINAL_STATUSES = ("ok", "failed", "timeout")
 POLL_INTERVAL_S = 1.0
 LOG_TAIL_LINES = 20
+LOG_TAIL_BYTES = 16384
 
 
 class SimEvalWarning(UserWarning):
@@ -76,64 +75,6 @@ class SimEvalWarning(UserWarning):
 
 def default_command() -> list[str]:
     return [sys.executable, "-m", "affordvla.evaluate"]
-
-
-# The guard: the session leader of every evaluation. It runs the evaluator as its child (same
-# process group) and exits with its exit code; if its parent (the trainer) is gone it kills the
-# group. A Python-level SIGTERM handler (not SIG_IGN, which exec would pass on to the child) lets
-# it outlive a group-wide SIGTERM until the evaluator has exited, so its exit code is the
-# evaluator's. Standard library only: it starts in milliseconds under ``python -I -S``.
-_GUARD = r"""
-import os, signal, subprocess, sys, time
-parent, grace = int(sys.argv[1]), float(sys.argv[2])
-signal.signal(signal.SIGTERM, lambda *_: None)
-child = subprocess.Popen(sys.argv[3:])
-def kill_group():
-    os.killpg(0, signal.SIGTERM)
-    end = time.monotonic() + grace
-    while child.poll() is None and time.monotonic() < end:
-        time.sleep(0.1)
-    os.killpg(0, signal.SIGKILL)
-while True:
-    try:
-        rc = child.wait(timeout=0.5)
-        break
-    except subprocess.TimeoutExpired:
-        if os.getppid() != parent:
-            kill_group()
-sys.exit(rc if rc >= 0 else 128 - rc)
-"""
-
-
-def guarded_argv(command: Sequence[str], parent_pid: int, grace_s: float) -> list[str]:
-    """argv that runs ``command`` under the guard, watching ``parent_pid``."""
-    return [sys.executable, "-I", "-S", "-c", _GUARD, str(parent_pid), str(grace_s), *command]
-
-
-# Every live evaluation, so that leaving the interpreter (however it happens) kills them.
-_LIVE: dict[int, subprocess.Popen] = {}
-_LIVE_LOCK = threading.Lock()
-
-
-@atexit.register
-def _kill_live_at_exit() -> None:
-    with _LIVE_LOCK:
-        procs = list(_LIVE.values())
-        _LIVE.clear()
-    for proc in procs:
-        kill_process_group(proc, 1.0)
-
-
-def _tail(path: Path, lines: int = LOG_TAIL_LINES) -> str:
-    try:
-        with open(path, "rb") as fh:
-            fh.seek(0, os.SEEK_END)
-            size = fh.tell()
-            fh.seek(max(0, size - 16384))
-            text = fh.read().decode("utf-8", errors="replace")
-    except OSError as exc:
-        return f"<log unreadable: {exc}>"
-    return "\n".join(text.splitlines()[-lines:])
 
 
 def _number(value: Any, key: str) -> float:
@@ -446,20 +387,14 @@ class SimEvalCallback(L.Callback):
         ev.out.mkdir(parents=True)
         cmd = self.eval_command(ev)
         env = {**os.environ, **self.env}
-        with open(ev.log_path, "ab") as logf:
-            logf.write(f"# affordvla sim eval of step {ev.step}: {' '.join(cmd)}\n".encode())
-            logf.flush()
-            try:
-                ev.proc = subprocess.Popen(
-                    guarded_argv(cmd, os.getpid(), self.kill_grace_s), stdin=subprocess.DEVNULL, stdout=logf,
-                    stderr=subprocess.STDOUT, env=env, start_new_session=True, close_fds=True,
-                )
+        with open_log(ev.log_path, f"# affordvla sim eval of step {ev.step}: {' '.join(cmd)}") as logf:
+            try:  # the guard leads the evaluator's process group: see the module docstring
+                ev.proc = spawn(guarded_argv(cmd, os.getpid(), self.kill_grace_s), logf, env=env, stdin=subprocess.DEVNULL)
             except OSError as exc:
                 self._finish(trainer, ev, "failed", f"could not start the evaluator: {exc}")
                 return
         ev.started_at, ev.started_unix = time.monotonic(), time.time()
-        with _LIVE_LOCK:
-            _LIVE[ev.proc.pid] = ev.proc
+        kill_at_exit(ev.proc, 1.0)  # leaving the interpreter, however it happens, kills it
         self._running.append(ev)
         log.info("sim eval: step %d started (pid %d), log %s", ev.step, ev.proc.pid, ev.log_path)
 
@@ -499,8 +434,7 @@ class SimEvalCallback(L.Callback):
         if ev.proc is None:
             return
         kill_process_group(ev.proc, self.kill_grace_s)
-        with _LIVE_LOCK:
-            _LIVE.pop(ev.proc.pid, None)
+        forget_at_exit(ev.proc)
         if ev in self._running:
             self._running.remove(ev)
 
@@ -556,11 +490,12 @@ class SimEvalCallback(L.Callback):
                      metrics["sim_eval/success_ci95_high"], results["episodes"])
         else:
             record["reason"] = reason
-            tail = _tail(ev.log_path) if ev.started_at is not None else ""
-            record["log_tail"] = tail
+            log_tail = (tail(ev.log_path, LOG_TAIL_LINES, max_bytes=LOG_TAIL_BYTES, unreadable="<log unreadable: {exc}>")
+                        if ev.started_at is not None else "")
+            record["log_tail"] = log_tail
             warnings.warn(
                 f"sim eval of step {ev.step} {status}: {reason}. No result is logged for it. "
-                f"Log: {ev.log_path}" + (f"\n--- last lines of the log ---\n{tail}" if tail else ""),
+                f"Log: {ev.log_path}" + (f"\n--- last lines of the log ---\n{log_tail}" if log_tail else ""),
                 SimEvalWarning, stacklevel=2,
             )
         if status in FINAL_STATUSES:

@@ -10,7 +10,7 @@
   ``trainer.gradient_clip_val``); Lightning writes them into the DeepSpeed config.
 * Checkpoints are DeepSpeed folders (``<name>.ckpt/checkpoint/*.pt``). Each is written into a
   temporary folder and swapped in when every rank has finished, so a crash while saving leaves
-  the previous checkpoint usable. :func:`consolidate` turns a folder into one ordinary
+  the previous checkpoint usable. :func:`~affordvla.inference.checkpoint.consolidate` turns a folder into one ordinary
   checkpoint file for evaluation and serving (``python -m affordvla.consolidate``), and
   :func:`affordvla.inference.checkpoint.read_checkpoint` does that on the fly for a folder.
 """
@@ -18,13 +18,14 @@
 from __future__ import annotations
 
 import logging
-import os
 import shutil
 from pathlib import Path
 from typing import Any
 
 import torch
 from lightning.pytorch.strategies import DDPStrategy, DeepSpeedStrategy
+
+from affordvla.utils.io import folder_temp, swap_folder
 
 log = logging.getLogger("affordvla")
 
@@ -68,21 +69,14 @@ class AffordDeepSpeedStrategy(DeepSpeedStrategy):
     # ----------------------------------------------------------------- checkpoints
     def save_checkpoint(self, checkpoint: dict, filepath, storage_options: Any | None = None) -> None:
         target = Path(self.broadcast(str(filepath)))
-        tmp = target.with_name(f".{target.name}.tmp")
+        tmp = folder_temp(target)  # ``.<name>.tmp``: resume's STALE_PATTERNS clear it after a kill
         if self.is_global_zero and tmp.exists():
             shutil.rmtree(tmp)
         self.barrier("affordvla_ckpt_tmp_clean")
         super().save_checkpoint(checkpoint, tmp, storage_options)
         self.barrier("affordvla_ckpt_written")
         if self.is_global_zero:
-            old = target.with_name(f".{target.name}.old")
-            if old.exists():
-                shutil.rmtree(old)
-            if target.exists():
-                os.replace(target, old)
-            os.replace(tmp, target)
-            if old.exists():
-                shutil.rmtree(old)
+            swap_folder(tmp, target)  # the previous checkpoint waits as ``.<name>.old`` until this one is in place
         self.barrier("affordvla_ckpt_swapped")
 
 

@@ -4,6 +4,8 @@
 - ``LeRobotWriter(root, fps=..., features=...)``: writes v3.0 that ``lerobot.LeRobotDataset`` loads.
 - ``add_string_columns(root, {name: values})``: per-frame string columns, declared in info.json.
 - ``encode_video`` / ``VideoDecoder``: the PyAV video helpers both use.
+- :mod:`.samples` (not imported here: it needs torch and the config schema): a dataset as model
+  samples (``LeRobotChunkDataset``) and its start-up check against a config (``check_source``).
 
 The ``lerobot`` package itself is not a dependency (it pins an older torch); tools/lerobot_interop.py
 checks interoperability from a side venv (tools/setup_lerobot_venv.sh).

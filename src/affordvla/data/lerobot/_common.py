@@ -15,19 +15,16 @@ Facts (checked against lerobot 0.4.4, codebase v3.0):
 
 from __future__ import annotations
 
-import contextlib
 import io
 import json
-import os
-import tempfile
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from affordvla.utils.io import atomic_write_bytes, atomic_write_text
+from affordvla.utils.io import atomic_write_bytes, atomic_write_text, commit_temp
+from affordvla.utils.io import temp_beside as temp_path_beside  # noqa: F401  (video.py and writer.py stream into one)
 
 V30 = "v3.0"
 V21 = "v2.1"
@@ -97,41 +94,7 @@ def write_parquet(path: Path, table: pa.Table) -> None:
     atomic_write_bytes(path, table_to_parquet_bytes(table))
 
 
-def fsync_dir(path: Path) -> None:
-    with contextlib.suppress(OSError):
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-def temp_path_beside(path: Path) -> Path:
-    """A fresh temporary file name in ``path``'s folder (same file system, so os.replace is atomic)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)
-    return Path(tmp)
-
-
 def commit(tmp: Path, final: Path) -> None:
-    """fsync ``tmp`` and rename it over ``final`` (the streaming counterpart of atomic_write_bytes)."""
-    with open(tmp, "rb+") as fh:
-        os.fsync(fh.fileno())
-    os.replace(tmp, final)
-    fsync_dir(final.parent)
-
-
-@contextlib.contextmanager
-def atomic_output(path: Path) -> Iterator[Path]:
-    """Yield a temporary path to write ``path`` through; it replaces ``path`` only on success."""
-    tmp = temp_path_beside(path)
-    try:
-        yield tmp
-        commit(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    """fsync ``tmp`` (from ``temp_path_beside``) and rename it over ``final``, then fsync the folder
+    (the streaming counterpart of atomic_write_bytes)."""
+    commit_temp(tmp, final, fsync=True, fsync_dir=True)

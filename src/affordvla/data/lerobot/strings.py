@@ -19,7 +19,9 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ._common import DATA_DIR, DEFAULT_FEATURES, INFO_PATH, V21, V30, read_json, temp_path_beside, write_json
+from affordvla.utils.io import commit_temp, staged_temp
+
+from ._common import DATA_DIR, DEFAULT_FEATURES, INFO_PATH, V21, V30, read_json, write_json
 from .errors import DatasetFormatError
 
 STRING_FEATURE = {"dtype": "string", "shape": [1], "names": None}
@@ -52,19 +54,13 @@ def _with_columns(table: pa.Table, new: dict[str, list[str]]) -> pa.Table:
 
 def _stage_file(path: Path, table: pa.Table) -> Path:
     """Write ``table`` to a temporary file beside ``path``; returns the temporary path."""
-    tmp = temp_path_beside(path)
-    try:
+    with staged_temp(path) as tmp:  # fsynced now, renamed by _swap once every file is staged
         pq.write_table(table, tmp, compression="snappy")
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return tmp
 
 
 def _swap(tmp: Path, path: Path) -> None:
-    os.replace(tmp, path)
+    commit_temp(tmp, path, fsync=False)
 
 
 def _backup(path: Path) -> Path:
@@ -166,7 +162,7 @@ def add_string_columns(root: str | Path, columns: dict[str, Sequence[str]]) -> N
         # original would be a no-op that leaves the link behind, so those are just removed).
         for bak, path in backups:
             if path in swapped:
-                os.replace(bak, path)
+                commit_temp(bak, path, fsync=False)
             else:
                 bak.unlink(missing_ok=True)
         for tmp, _ in staged:

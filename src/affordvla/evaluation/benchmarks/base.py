@@ -3,8 +3,9 @@ facts it records, and the columns and table of the paper it reports into.
 
 ``python -m affordvla.evaluate`` asks :func:`benchmark_for` (``evaluate``'s ``task``) for one and
 calls it in this order: :meth:`Benchmark.plan` (checks the benchmark's keys, no simulator),
-:meth:`run_name`, :meth:`episodes`, :meth:`protocol_info` and :meth:`plan_info`, then, once the
-episodes ran, :meth:`entries` (also when shards are merged) and :meth:`tables`.
+:meth:`~Benchmark.run_name`, :meth:`~Benchmark.episodes`, :meth:`~Benchmark.protocol_info` and
+:meth:`~Benchmark.plan_info`, then, once the episodes ran, :meth:`~Benchmark.entries` (also when shards
+are merged) and :meth:`~Benchmark.tables`.
 """
 from __future__ import annotations
 

@@ -44,7 +44,7 @@ def select_plus_tasks(catalogue: list[dict], plan: dict[str, Any], per_category:
 def plus_catalogue(python: Path, classification: str | None) -> dict[str, Any]:
     """The LIBERO-Plus task list with categories, from the installed package (in the LIBERO venv)."""
     from affordvla.config.store import project_root
-    from affordvla.evaluation.workers import sim_env
+    from affordvla.simulation.workers import sim_env
     from affordvla_sim.tasks.libero_plus import resolve_classification
 
     path = resolve_classification(classification, project_root())

@@ -3,7 +3,7 @@
 :class:`LeRobotChunkDataset` maps one LeRobot dataset (any codebase the reader supports) and a
 :class:`~affordvla.config.schema.ModalityConfig` to the plain batch dicts the policy consumes
 (see :mod:`affordvla.data.batch`). Action chunks never cross an episode end: steps past it repeat
-the last valid action and are False in ``action_mask``. :func:`validate_source` is the start-up
+the last valid action and are False in ``action_mask``. :func:`check_source` is the start-up
 pass: every problem is reported with its file, episode and frame, before any training.
 """
 
@@ -97,7 +97,7 @@ def _mask_columns(reader: LeRobotReader, modality: ModalityConfig, views: Sequen
     return {key: [f"{modality.masks[key]}.{v}" for v in views] for key in mask_keys}
 
 
-def validate_source(
+def check_source(
     reader: LeRobotReader,
     source: DatasetSourceConfig,
     modality: ModalityConfig,

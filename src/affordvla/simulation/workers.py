@@ -1,4 +1,5 @@
-"""Running episodes in sim worker processes (the sim venv's python) and surviving their failures.
+"""Running episodes in sim worker processes (the sim venv's python) and surviving their failures:
+what evaluation (:mod:`affordvla.evaluation.runner`) and recording (:mod:`affordvla.data.record`) share.
 
 The pool splits episodes over W workers, each a ``python -m affordvla_sim.worker JOB.json``
 subprocess with its stderr in ``<out>/logs/worker-N.log``. A worker that exits non-zero, or
@@ -13,7 +14,6 @@ import dataclasses
 import json
 import os
 import queue
-import subprocess
 import sys
 import threading
 import time
@@ -22,6 +22,7 @@ from typing import Any, Callable
 
 from affordvla.config.store import project_root
 from affordvla.utils.io import atomic_write_text
+from affordvla.utils.proc import open_log, spawn, tail
 
 SIM_VENV_ENV = "AFFORDVLA_SIM_PYTHON"
 
@@ -101,13 +102,6 @@ class WorkerFailure:
         return dataclasses.asdict(self)
 
 
-def _tail(path: Path, lines: int = 30) -> str:
-    try:
-        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
-    except OSError:
-        return ""
-
-
 class _Worker:
     def __init__(self, name: str, episodes: list[dict[str, int]], job: EpisodeJob, out_dir: Path, python: Path):
         self.name = name
@@ -117,11 +111,9 @@ class _Worker:
         payload = {"mode": job.mode, "task": job.task, "spec": job.spec, "episodes": episodes,
                    "out_dir": str(out_dir), **job.extra}
         atomic_write_text(self.job_path, json.dumps(payload, indent=1))
-        self.log = open(self.log_path, "ab")
-        self.proc = subprocess.Popen(
-            [str(python), "-m", "affordvla_sim.worker", str(self.job_path)],
-            stdout=subprocess.PIPE, stderr=self.log, env=sim_env(), cwd=str(out_dir),
-        )
+        with open_log(self.log_path) as log:  # in our process group: killing ours (sim_eval's guard) kills it
+            self.proc = spawn([str(python), "-m", "affordvla_sim.worker", str(self.job_path)], log, stdout_pipe=True,
+                              env=sim_env(), cwd=str(out_dir), new_session=False)
         self.last_progress = time.monotonic()
         self.lines: queue.Queue[str] = queue.Queue()
         self.reader = threading.Thread(target=self._read, daemon=True)
@@ -136,7 +128,6 @@ class _Worker:
         if self.proc.poll() is None:
             self.proc.kill()
         self.proc.wait()
-        self.log.close()
 
 
 class WorkerPool:
@@ -227,8 +218,8 @@ class WorkerPool:
                     requeue = restarts < self.max_restarts and bool(left)
                     self.failures.append(WorkerFailure(
                         worker=w.name, reason=reason, returncode=None if hung else rc, log=str(w.log_path),
-                        log_tail=_tail(w.log_path), requeued=[int(e["id"]) for e in left] if requeue else []))
-                    print(f"[affordvla] sim {w.name} {reason}; log: {w.log_path}\n{_tail(w.log_path, 10)}",
+                        log_tail=tail(w.log_path, 30), requeued=[int(e["id"]) for e in left] if requeue else []))
+                    print(f"[affordvla] sim {w.name} {reason}; log: {w.log_path}\n{tail(w.log_path, 10)}",
                           file=sys.stderr, flush=True)
                     if requeue:
                         restarts += 1
