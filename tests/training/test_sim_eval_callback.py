@@ -19,6 +19,7 @@ import torch
 from affordvla.training.trainer import build_callbacks, build_trainer
 from affordvla.models.build import build_policy, checkpoint_meta
 from affordvla.inference.checkpoint import read_checkpoint
+from affordvla.config.schema import SimEvalConfig
 from affordvla.errors import ConfigError
 from affordvla.training.checks import check_fit_config
 from affordvla.data.datamodule import build_datamodule
@@ -107,8 +108,8 @@ def test_failed_evaluation_is_reported_with_its_log_and_training_finishes(compos
 
 
 def test_hung_evaluations_are_killed_with_their_process_group_and_queued_ones_still_run(compose, tmp_path):
-    cb = SimEvalCallback(run_dir=tmp_path, every_n_steps=2, at_end=False, trials=2, workers=1, timeout_s=2.0,
-                         max_concurrent=1, command=_fake("hang", "--ignore-term"), kill_grace_s=0.5)
+    cb = SimEvalCallback(SimEvalConfig(every_n_steps=2, at_end=False, trials=2, workers=1, timeout_s=2.0, max_concurrent=1,
+                                       command=_fake("hang", "--ignore-term")), tmp_path, kill_grace_s=0.5)
     with pytest.warns(SimEvalWarning, match="timeout"):
         _fit(compose, tmp_path, "trainer.max_steps=4", extra_callbacks=[cb])
     recs = _records(tmp_path)
@@ -130,8 +131,8 @@ def test_training_crash_waits_for_the_running_evaluation_and_skips_queued_ones(c
             if trainer.global_step == 3:
                 raise RuntimeError("boom")
 
-    cb = SimEvalCallback(run_dir=tmp_path, every_n_steps=1, at_end=True, trials=2, workers=1, timeout_s=1.5,
-                         command=_fake("hang"), kill_grace_s=0.5)
+    cb = SimEvalCallback(SimEvalConfig(every_n_steps=1, at_end=True, trials=2, workers=1, timeout_s=1.5,
+                                       command=_fake("hang")), tmp_path, kill_grace_s=0.5)
     with pytest.warns(SimEvalWarning), pytest.raises(RuntimeError, match="boom"):
         _fit(compose, tmp_path, "trainer.max_steps=6", extra_callbacks=[cb, Boom()])
     recs = {r["step"]: r for r in _records(tmp_path)}
@@ -177,7 +178,7 @@ class _Stub:
 
 def test_state_dict_round_trip_and_resume_bookkeeping(tmp_path):
     old, new = tmp_path / "old", tmp_path / "new"
-    cb = SimEvalCallback(run_dir=old, every_n_steps=2, command=_fake("crash"))
+    cb = SimEvalCallback(SimEvalConfig(every_n_steps=2, command=_fake("crash")), old)
     for step in (4, 6):
         cb.checkpoint_path(step).parent.mkdir(parents=True, exist_ok=True)
         torch.save({"global_step": step}, cb.checkpoint_path(step))
@@ -190,7 +191,7 @@ def test_state_dict_round_trip_and_resume_bookkeeping(tmp_path):
     state = torch.load(tmp_path / "state.pt", weights_only=True)["state"]
     assert state["evaluated"] == [{"step": 2, "status": "ok"}] and [p["step"] for p in state["pending"]] == [4, 6, 8]
 
-    resumed = SimEvalCallback(run_dir=new, every_n_steps=2, command=_fake("crash"))
+    resumed = SimEvalCallback(SimEvalConfig(every_n_steps=2, command=_fake("crash")), new)
     resumed.load_state_dict(state)
     assert resumed.state_dict()["pending"] == state["pending"]  # saved again before on_train_start: kept
     assert resumed._loaded_steps == {2, 4, 6, 8}  # never saved/evaluated again in the resumed run

@@ -53,6 +53,7 @@ from typing import Any, Iterable, Sequence
 
 import lightning as L
 
+from affordvla.config.schema import SimEvalConfig
 from affordvla.utils.proc import forget_at_exit, guarded_argv, kill_at_exit, kill_process_group, open_log, spawn, tail
 
 log = logging.getLogger("affordvla.sim_eval")
@@ -163,39 +164,27 @@ class _Eval:
 class SimEvalCallback(L.Callback):
     """Evaluates checkpoints in simulation in background processes; see the module docstring."""
 
-    def __init__(
-        self,
-        run_dir: str | Path | None = None,
-        every_n_steps: int = 1000,
-        at_end: bool = True,
-        sim: str = "pick_cube",
-        trials: int = 20,
-        workers: int = 2,
-        seed: int = 1_000_000,
-        timeout_s: float = 1800.0,
-        max_concurrent: int = 1,
-        command: Sequence[str] | None = None,
-        overrides: Iterable[str] = (),
-        env: dict[str, str] | None = None,
-        weights_only: bool = True,
-        kill_grace_s: float = 5.0,
-        poll_interval_s: float = POLL_INTERVAL_S,
-    ) -> None:
-        if every_n_steps < 1 or trials < 1 or workers < 1 or max_concurrent < 1 or timeout_s <= 0:
+    def __init__(self, cfg: SimEvalConfig | Any | None = None, run_dir: str | Path | None = None, *,
+                 kill_grace_s: float = 5.0, poll_interval_s: float = POLL_INTERVAL_S) -> None:
+        """``cfg``: the ``callbacks.sim_eval`` section (a :class:`~affordvla.config.schema.SimEvalConfig`
+        or its composed DictConfig; None: the defaults). ``kill_grace_s`` and ``poll_interval_s``
+        are the supervisor's timings (tests shorten them)."""
+        cfg = SimEvalConfig() if cfg is None else cfg
+        if cfg.every_n_steps < 1 or cfg.trials < 1 or cfg.workers < 1 or cfg.max_concurrent < 1 or cfg.timeout_s <= 0:
             raise ValueError("every_n_steps, trials, workers, max_concurrent must be >= 1 and timeout_s > 0")
         self.run_dir = Path(run_dir) if run_dir is not None else None
-        self.every_n_steps = int(every_n_steps)
-        self.at_end = bool(at_end)
-        self.sim = str(sim)
-        self.trials = int(trials)
-        self.workers = int(workers)
-        self.seed = int(seed)
-        self.timeout_s = float(timeout_s)
-        self.max_concurrent = int(max_concurrent)
-        self.command = list(command) if command else default_command()
-        self.overrides = [str(o) for o in overrides]
-        self.env = {str(k): str(v) for k, v in (env or {}).items()}
-        self.weights_only = bool(weights_only)
+        self.every_n_steps = int(cfg.every_n_steps)
+        self.at_end = bool(cfg.at_end)
+        self.sim = str(cfg.sim)
+        self.trials = int(cfg.trials)
+        self.workers = int(cfg.workers)
+        self.seed = int(cfg.seed)
+        self.timeout_s = float(cfg.timeout_s)
+        self.max_concurrent = int(cfg.max_concurrent)
+        self.command = list(cfg.command) if cfg.command else default_command()
+        self.overrides = [str(o) for o in cfg.overrides]
+        self.env = {str(k): str(v) for k, v in (cfg.env or {}).items()}
+        self.weights_only = bool(cfg.weights_only)
         self.kill_grace_s = float(kill_grace_s)
         self.poll_interval_s = float(poll_interval_s)
         self._evaluated: dict[int, str] = {}  # step -> final status
@@ -208,24 +197,6 @@ class SimEvalCallback(L.Callback):
         self._warned_behind = False
         self._latest_logged_step = -1  # concurrent evaluations finish in any order
         self._disabled_reason: str | None = None
-
-    @classmethod
-    def from_config(cls, cfg: Any, run_dir: str | Path | None) -> "SimEvalCallback":
-        return cls(
-            run_dir=run_dir,
-            every_n_steps=cfg.every_n_steps,
-            at_end=cfg.at_end,
-            sim=cfg.sim,
-            trials=cfg.trials,
-            workers=cfg.workers,
-            seed=cfg.seed,
-            timeout_s=cfg.timeout_s,
-            max_concurrent=cfg.max_concurrent,
-            command=list(cfg.command) if cfg.command else None,
-            overrides=list(cfg.overrides),
-            env=dict(cfg.env),
-            weights_only=cfg.weights_only,
-        )
 
     # ----------------------------------------------------------------- paths
     @property

@@ -97,7 +97,7 @@ def build_callbacks(cfg: DictConfig, run_dir: Path, checkpointing: bool = True) 
     if cb.sim_eval.enabled:
         from affordvla.training.sim_eval import SimEvalCallback
 
-        callbacks.append(SimEvalCallback.from_config(cb.sim_eval, run_dir))
+        callbacks.append(SimEvalCallback(cb.sim_eval, run_dir))
     return callbacks
 
 
