@@ -1,11 +1,14 @@
 """The package's layout holds: no import cycle (module-level and function-level imports alike), the
-inference side runs without Lightning, and the top level holds only the commands and the CLI."""
+inference side runs without Lightning, the top level holds only the commands and the CLI, and an
+import inside a function says why it is not at the top of its module."""
 
 from __future__ import annotations
 
 import ast
+import io
 import subprocess
 import sys
+import tokenize
 from pathlib import Path
 
 from affordvla import cli
@@ -128,6 +131,94 @@ def test_top_level_holds_only_commands_and_the_cli():
     rooms = {p.name for p in PACKAGE.iterdir() if p.is_dir() and (p / "__init__.py").exists()}
     assert rooms == {"ablation", "config", "data", "evaluation", "inference", "models", "reporting", "segmenters",
                      "simulation", "training", "utils"}, sorted(rooms)
+
+
+#: third-party packages that are slow to import or optional: imported inside a function only with a reason
+HEAVY_PACKAGES = frozenset({"torch", "torchvision", "lightning", "pytorch_lightning", "transformers", "peft",
+                            "deepspeed", "wandb", "matplotlib", "av", "mujoco", "robosuite"})
+
+
+def unexplained_function_imports(source: str) -> list[tuple[int, str]]:
+    """(line, statement) of each import inside a function, of the project's own packages
+    (``affordvla*``, relative imports included) or of :data:`HEAVY_PACKAGES`, that has no comment:
+    none at the end of one of its lines, none on the line directly above, and it is not in a run of
+    imports (no blank line between) directly below such a comment."""
+    lines = source.splitlines()
+    comment_lines, code_lines = set(), set()
+    for tok in tokenize.generate_tokens(io.StringIO(source).readline):
+        if tok.type == tokenize.COMMENT:
+            comment_lines.add(tok.start[0])
+        elif tok.type not in (tokenize.NL, tokenize.NEWLINE, tokenize.INDENT, tokenize.DEDENT, tokenize.ENDMARKER):
+            code_lines.update(range(tok.start[0], tok.end[0] + 1))
+    only_comment = comment_lines - code_lines
+
+    in_function: list[ast.Import | ast.ImportFrom] = []
+
+    def walk(node: ast.AST, inside: bool) -> None:
+        for child in ast.iter_child_nodes(node):
+            if inside and isinstance(child, (ast.Import, ast.ImportFrom)):
+                in_function.append(child)
+            walk(child, inside or isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)))
+
+    walk(ast.parse(source), False)
+
+    def checked(node: ast.Import | ast.ImportFrom) -> bool:
+        if isinstance(node, ast.ImportFrom):
+            if node.level:
+                return True
+            names = [node.module or ""]
+        else:
+            names = [a.name for a in node.names]
+        return any(n.startswith("affordvla") or n.split(".")[0] in HEAVY_PACKAGES for n in names)
+
+    by_end = {node.end_lineno: node for node in in_function}
+    under: dict[int, bool] = {}
+
+    def under_comment(node: ast.Import | ast.ImportFrom) -> bool:  # a comment line above it or above its run
+        if node.lineno not in under:
+            above = node.lineno - 1
+            under[node.lineno] = above in only_comment or (above in by_end and under_comment(by_end[above]))
+        return under[node.lineno]
+
+    def has_reason(node: ast.Import | ast.ImportFrom) -> bool:
+        return under_comment(node) or any(n in comment_lines for n in range(node.lineno, node.end_lineno + 1))
+
+    return [(node.lineno, lines[node.lineno - 1].strip()) for node in sorted(in_function, key=lambda n: n.lineno)
+            if checked(node) and not has_reason(node)]
+
+
+def test_the_unexplained_import_finder():
+    src = """
+import torch
+
+
+def f():
+    import torch
+    # lazy: a reason
+    from affordvla.models import build
+    from affordvla.models import policy
+
+    from affordvla.data import record
+    import json
+    from affordvla import cli  # lazy: a reason
+    from . import sibling
+    import lightning as L
+"""
+    assert unexplained_function_imports(src) == [(6, "import torch"), (11, "from affordvla.data import record"),
+                                                 (14, "from . import sibling"), (15, "import lightning as L")]
+
+
+def test_function_level_imports_say_why():
+    """Imports sit at the top of their module (issue 23): one inside a function, of the package's own
+    modules or of a slow or optional third-party package (:data:`HEAVY_PACKAGES`), carries its reason
+    in a comment (``# lazy: <reason>``): a command's ``--help`` that answers without torch, Lightning,
+    transformers or Hydra (measured), an optional dependency, the inference side kept free of Lightning."""
+    found = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        bad = unexplained_function_imports(path.read_text())
+        if bad:
+            found[str(path.relative_to(SRC))] = bad
+    assert not found, f"imports inside functions without a comment saying why (move them to the top): {found}"
 
 
 def test_inference_never_imports_lightning(tiny_checkpoint, tmp_path):

@@ -23,6 +23,7 @@ class ConsolidateConfig:
 
 
 def consolidate_checkpoint(cfg: ConsolidateConfig) -> int:
+    # lazy: inference.checkpoint imports torch and transformers (+3.5 s); `consolidate --help` takes 0.13 s
     from affordvla.inference.checkpoint import consolidate, consolidated_path, is_deepspeed_checkpoint, read_checkpoint
 
     folder = Path(cfg.checkpoint)

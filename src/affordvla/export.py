@@ -24,6 +24,7 @@ class ExportConfig:
 def export(cfg: ExportConfig) -> int:
     if not Path(cfg.checkpoint).exists():
         raise ConfigError(f"checkpoint={cfg.checkpoint!r} does not exist (a .ckpt written by affordvla.fit)")
+    # lazy: inference.checkpoint imports torch and transformers (+3.5 s); `export --help` takes 0.14 s
     from affordvla.inference.checkpoint import export_policy, load_policy
 
     out = export_policy(cfg.checkpoint, cfg.out)

@@ -11,6 +11,7 @@ import sys
 
 from affordvla import cli
 from affordvla.config.store import compose_config
+from affordvla.data.datamodule import build_datamodule
 from affordvla.training.checks import check_fit_config
 from affordvla.training.command import fit_command
 
@@ -22,8 +23,6 @@ def check(overrides: list[str]) -> str:
 
 def summary(cfg) -> str:
     """Validate a composed fit config and its data; returns the summary text."""
-    from affordvla.data.datamodule import build_datamodule
-
     schedule = check_fit_config(cfg)
     dm = build_datamodule(cfg.data, cfg.action_head)
     dm.check_data()

@@ -107,6 +107,7 @@ class AblateConfig:
 
 # ============================================================================ config
 def preset_dir() -> Path:
+    # lazy: config.store imports Hydra (+80 ms); spread imports this module and `spread --help` (0.23 s) answers without it
     from affordvla.config.store import config_dir
 
     return config_dir() / "ablate"
@@ -136,6 +137,7 @@ def load_preset(name: str) -> PresetConfig:
 
 
 def _check_preset(p: PresetConfig, path: Path) -> None:
+    # lazy: config.store imports Hydra (+80 ms); spread imports this module and `spread --help` (0.23 s) answers without it
     from affordvla.config.store import config_dir, experiment_files
 
     where = f"preset {path}"
@@ -259,8 +261,10 @@ def jobs_for(cfg: AblateConfig) -> list[Job]:
 
 def check_configs(settings: Settings, jobs: Sequence[Job]) -> None:
     """Compose and validate every run's fit config (as the subprocess will) before launching any."""
-    from affordvla.errors import ConfigError
+    # lazy: training.checks imports torch, Lightning and transformers (+4.5 s); `ablate --help` takes 0.34 s
     from affordvla.training.checks import check_fit_config
+
+    # lazy: config.store imports Hydra (+80 ms); spread imports this module and `spread --help` (0.23 s) answers without it
     from affordvla.config.store import compose_config
 
     for job in jobs:

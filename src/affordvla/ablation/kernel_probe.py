@@ -20,14 +20,18 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from affordvla.errors import InputError
+
 #: the environment switches that pick other CPU kernels (and so another rounding) on one machine
 KERNEL_SWITCHES = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "MKL_ENABLE_INSTRUCTIONS", "OMP_NUM_THREADS")
 
 
 def probe(overrides: Sequence[str]) -> dict:
+    # lazy: spread imports KERNEL_SWITCHES from here, and `spread --help` (0.23 s) answers without torch and Lightning
     import lightning as L
     import torch
 
+    # lazy: the training stack (torch, Lightning, transformers: +4.5 s), for the same reason
     from affordvla.training.checks import check_fit_config
     from affordvla.data.datamodule import build_datamodule
     from affordvla.models.build import build_policy
@@ -68,8 +72,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     if any(a in ("-h", "--help", "help") for a in args):
         print(__doc__)
         return 0
-    from affordvla.errors import InputError
-
     try:
         result = probe(args)
     except InputError as exc:

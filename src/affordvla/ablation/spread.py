@@ -99,6 +99,7 @@ def parse_args(argv: Sequence[str]) -> SpreadConfig:
         key = o.split("=", 1)[0].lstrip("+~")
         if key in ("experiment", "seed", "run_dir"):
             raise ConfigError(f"overrides entry {o!r} sets {key}, which spread sets per run")
+    # lazy: config.store imports Hydra (+80 ms), which `spread --help` (0.23 s) and a bad key answer without
     from affordvla.config.store import experiment_files
 
     known = experiment_files()
@@ -186,6 +187,7 @@ def fit_command(cfg: SpreadConfig, run: Run) -> List[str]:
 
 def eval_settings(cfg: SpreadConfig) -> tuple[str, int]:
     """(sim, episodes) of the experiment's evaluation callback, which every run must have on."""
+    # lazy: config.store imports Hydra (+80 ms), which `spread --help` (0.23 s) and a bad key answer without
     from affordvla.config.store import compose_config
 
     try:
@@ -193,6 +195,7 @@ def eval_settings(cfg: SpreadConfig) -> tuple[str, int]:
     except Exception as exc:  # Hydra / OmegaConf composition errors name the key
         raise ConfigError(f"experiment={cfg.experiment} with overrides {cfg.overrides} does not compose: "
                           f"{type(exc).__name__}: {' '.join(str(exc).split())}") from None
+    # lazy: training.checks imports torch, Lightning and transformers (+4.5 s); `spread --help` takes 0.23 s
     from affordvla.training.checks import check_fit_config
 
     check_fit_config(fc)
@@ -353,6 +356,7 @@ def render(cfg: SpreadConfig, runs: Sequence[Run], probe: Dict[str, dict], meta:
 
 
 def _spread(cfg: SpreadConfig) -> int:
+    # lazy: torch costs +1.1 s; `spread --help` (0.23 s) and a bad key answer without it
     import torch
 
     sim, trials = eval_settings(cfg)

@@ -155,6 +155,7 @@ def load_sweep(path: str | Path) -> Sweep:
         raise _err(path, "run_cap", f"must be a positive integer, got {run_cap!r}")
     names = [n for n, _ in axes]
     if "experiment" in names:
+        # lazy: config.store imports Hydra (+85 ms), over 40% of `sweep --help` (0.17 s)
         from affordvla.config.store import experiment_files
 
         known = experiment_files()
@@ -243,7 +244,7 @@ def plan(args: SweepArgs) -> tuple[Sweep, list[tuple[dict[str, Any], list[str]]]
     runs = sweep.runs[: args.max_runs] if args.max_runs else sweep.runs
     preset = None
     if args.preset is not None:
-        from affordvla.errors import ConfigError
+        # lazy: ablation.ablate (reporting.tables) costs +70 ms, over 40% of `sweep --help` (0.17 s)
         from affordvla.ablation.ablate import load_preset
 
         try:
@@ -256,6 +257,7 @@ def plan(args: SweepArgs) -> tuple[Sweep, list[tuple[dict[str, Any], list[str]]]
         if preset is not None:
             if "experiment" not in params:
                 raise ConfigError(f"{args.path}: preset= needs an experiment parameter in the sweep")
+            # lazy: as load_preset above (+70 ms on `sweep --help`, 0.17 s)
             from affordvla.ablation.ablate import preset_overrides
 
             extra = preset_overrides(preset, str(params["experiment"])) + extra

@@ -41,6 +41,7 @@ from typing import Any, Optional, Sequence, TextIO
 import numpy as np
 
 from affordvla import cli
+from affordvla.data.lerobot import DatasetFormatError, LeRobotReader, add_string_columns
 from affordvla.errors import ConfigError
 from affordvla.segmenters import SEGMENTERS, build_segmenter
 from affordvla.segmenters.base import (
@@ -235,8 +236,6 @@ def _read_json(path: Path) -> dict | None:
 
 
 def _open_reader(root: Path):
-    from affordvla.data.lerobot import DatasetFormatError, LeRobotReader
-
     if not root.exists():
         raise ConfigError(f"dataset {str(root)!r} does not exist")
     try:
@@ -257,8 +256,6 @@ def annotate(cfg: AnnotateConfig, *, out: TextIO | None = None) -> AnnotateSumma
 
     Raises :class:`ConfigError` for bad arguments / unmet requirements before any work.
     """
-    from affordvla.data.lerobot import add_string_columns
-
     out = sys.stdout if out is None else out
     start = time.perf_counter()
     if cfg.segmenter not in SEGMENTERS:

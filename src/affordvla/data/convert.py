@@ -143,6 +143,7 @@ def scan(cfg: ConvertConfig) -> list[EpisodeFolder]:
 
 
 def convert(cfg: ConvertConfig) -> Path:
+    # lazy: data.lerobot imports av and pyarrow (+0.1 s), over 40% of `convert --help` (0.24 s)
     from affordvla.data.lerobot import LeRobotWriter
 
     episodes = scan(cfg)

@@ -4,12 +4,20 @@ from __future__ import annotations
 
 import lightning as L
 import torch
-from torch.utils.data import DataLoader
+from torch.utils.data import ConcatDataset, DataLoader
 
 from affordvla.config.schema import ActionHeadConfig, DataConfig
 import logging
 
 from affordvla.data.batch import collate_batch
+from affordvla.data.lerobot import DatasetFormatError, LeRobotReader
+from affordvla.data.lerobot.samples import (
+    LeRobotChunkDataset,
+    check_source,
+    combine_stats,
+    source_stats,
+    split_episodes,
+)
 from affordvla.data.sampler import ResumableDataLoader, ResumableSampler
 from affordvla.data.synthetic import SyntheticAffordanceDataset
 from affordvla.registry import Registry
@@ -90,9 +98,6 @@ class LeRobotDataModule(L.LightningDataModule):
 
     def __init__(self, data: DataConfig, action_head: ActionHeadConfig) -> None:
         super().__init__()
-        from affordvla.data.lerobot import DatasetFormatError, LeRobotReader
-        from affordvla.data.lerobot.samples import split_episodes
-
         if not data.sources:
             raise DatasetFormatError("data.sources is empty; add data.sources=[{root: /path/to/lerobot/dataset}]")
         self.cfg, self.action_cfg = data, action_head
@@ -106,8 +111,6 @@ class LeRobotDataModule(L.LightningDataModule):
         self._built: tuple | None = None
 
     def check_data(self) -> None:
-        from affordvla.data.lerobot.samples import check_source
-
         if self.reports is not None:
             return
         reports = []
@@ -130,8 +133,6 @@ class LeRobotDataModule(L.LightningDataModule):
         return sum(ds.bad_frames_skipped for split in self._built for ds in split)
 
     def _datasets(self):
-        from affordvla.data.lerobot.samples import LeRobotChunkDataset
-
         self.check_data()
         if self._built is None:
             train, val = [], []
@@ -163,8 +164,6 @@ class LeRobotDataModule(L.LightningDataModule):
         self.cache_info = {"frames": frames, "bytes": need, "seconds": round(time.perf_counter() - t0, 2)}
 
     def stats(self) -> dict[str, dict[str, list[float]]]:
-        from affordvla.data.lerobot.samples import combine_stats, source_stats
-
         train, _ = self._datasets()
         out = {}
         for name, key in (("state", self.cfg.modality.state), ("action", self.cfg.modality.action)):
@@ -180,30 +179,22 @@ class LeRobotDataModule(L.LightningDataModule):
         return collate_batch(samples)
 
     def train_dataloader(self) -> DataLoader:
-        from torch.utils.data import ConcatDataset, WeightedRandomSampler
-
         train, _ = self._datasets()
         if len(train) == 1:
             dataset, weights = train[0], None
         else:
             empty = [str(src.root) for ds, src in zip(train, self.cfg.sources) if len(ds) == 0]
             if empty:
-                from affordvla.data.lerobot import DatasetFormatError
-
                 raise DatasetFormatError(f"mixture sources {empty} have no training frames (episode split / skipping); "
                                          "lower data.val_fraction or drop them from data.sources")
             dataset = ConcatDataset(train)
             total = sum(s.weight for s in self.cfg.sources)
             weights = torch.cat([torch.full((len(ds),), src.weight / total / max(len(ds), 1)) for ds, src in zip(train, self.cfg.sources)])
         if len(dataset) == 0:
-            from affordvla.data.lerobot import DatasetFormatError
-
             raise DatasetFormatError("no training frames left after the episode split / skipping")
         return resumable_loader(dataset, self.cfg.batch_size, self.cfg, self._collate, shuffle=True, train=True, weights=weights)
 
     def val_dataloader(self) -> DataLoader:
-        from torch.utils.data import ConcatDataset
-
         _, val = self._datasets()
         dataset = ConcatDataset(val)
         return resumable_loader(dataset, self.cfg.val_batch_size, self.cfg, self._collate, shuffle=False, train=False)

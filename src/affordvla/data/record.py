@@ -50,6 +50,10 @@ from affordvla.config.schema import RecordConfig
 from affordvla.errors import ConfigError
 from affordvla.utils.stats import wilson_interval
 from affordvla.utils.io import atomic_folder, atomic_write_text
+import affordvla_sim
+from affordvla_sim import __version__ as sim_version
+from affordvla_sim import worker
+from affordvla_sim.tasks import TASKS, make_spec, spec_to_dict, task_names
 
 #: Bump when the conversion (layout, columns, metadata) changes: datasets with another version regenerate.
 FORMAT_VERSION = 1
@@ -100,9 +104,6 @@ def _sim_code_digest() -> str:
     masks, success, expert) and the worker's ``record_episode`` (not its eval code)."""
     import inspect
 
-    import affordvla_sim
-    from affordvla_sim import worker
-
     base = Path(affordvla_sim.__file__).resolve().parent
     h = hashlib.sha256()
     for path in sorted((base / "tasks").glob("*.py")):
@@ -113,10 +114,10 @@ def _sim_code_digest() -> str:
 
 def resolve(cfg: RecordConfig) -> ResolvedRecord:
     """Check every argument (no simulator, no worker) and compute the dataset's fingerprint."""
-    from affordvla_sim import __version__ as sim_version
-    from affordvla_sim.tasks import make_spec, spec_to_dict, task_names
-
+    # lazy: config.store imports Hydra (+80 ms), over 25% of `record --help` (0.28 s)
     from affordvla.config.store import project_root
+
+    # lazy: data.lerobot imports av and pyarrow (+0.1 s), over 35% of `record --help` (0.28 s)
     from affordvla.data.lerobot import DatasetFormatError
     from affordvla.data.lerobot.video import resolve_codec
 
@@ -175,8 +176,6 @@ def resolve(cfg: RecordConfig) -> ResolvedRecord:
 
 def _typed_spec(task: str, overrides: Mapping[str, Any]) -> dict[str, Any]:
     """Spec overrides checked against the spec field's default type (YAML gives ints, lists, ...)."""
-    from affordvla_sim.tasks import TASKS
-
     if task not in TASKS:
         return dict(overrides)
     spec_cls = TASKS[task][0]
@@ -236,6 +235,7 @@ def _staging_dir(r: ResolvedRecord) -> Path:
 
 
 def _run_workers(r: ResolvedRecord, staging: Path, log: Callable[[str], None]) -> tuple[dict[int, dict], list[dict], float]:
+    # lazy: simulation.workers imports config.store (Hydra, +0.1 s), over 30% of `record --help` (0.28 s)
     from affordvla.simulation.workers import EpisodeJob, WorkerPool
 
     cfg = r.cfg
@@ -296,7 +296,10 @@ def _load_npz(staging: Path, res: dict, views: list[str]) -> dict[str, np.ndarra
 def _write_dataset(r: ResolvedRecord, staging: Path, kept: list[dict], dest: Path,
                    log: Callable[[str], None]) -> dict[str, int]:
     """Convert the kept episodes (in id order) into a LeRobot v3.0 dataset at ``dest``; returns empty-mask counts."""
+    # lazy: data.lerobot imports av and pyarrow (+0.1 s), over 35% of `record --help` (0.28 s)
     from affordvla.data.lerobot import LeRobotWriter
+
+    # lazy: the segmenters package imports torch (+1.3 s); `record --help` takes 0.28 s
     from affordvla.segmenters.base import encode_mask_png, mask_relpath
 
     first = _load_npz(staging, kept[0], r.views)
@@ -397,6 +400,7 @@ def record(cfg: RecordConfig | ResolvedRecord, *, log: Callable[[str], None] | N
     with atomic_folder(out, unique=True) as dest:
         t_conv = time.perf_counter()
         empty = _write_dataset(r, staging, kept, dest, log)
+        # lazy: data.lerobot imports av and pyarrow (+0.1 s), over 35% of `record --help` (0.28 s)
         from affordvla.data.lerobot import LeRobotReader
 
         with LeRobotReader(dest) as reader:  # our reader must accept what we wrote
@@ -516,8 +520,6 @@ def _record(cfg: RecordConfig) -> int:
 
 
 def _tasks() -> str:
-    from affordvla_sim.tasks import task_names
-
     return "recordable tasks: " + ", ".join(task_names(recordable=True))
 
 

@@ -61,6 +61,7 @@ from affordvla.evaluation.shards import MergeConfig, _merge, parse_shard, plan_d
 from affordvla.evaluation.benchmarks import benchmark_for, write_tables
 from affordvla.evaluation.summary import markdown, summarise
 from affordvla.reporting.figures import overlay_grid, write_video
+from affordvla.simulation.workers import SIM_VENVS, EpisodeJob, WorkerPool, sim_python
 from affordvla.utils.io import atomic_path, atomic_write_text
 
 
@@ -127,7 +128,7 @@ def check_eval_config(cfg, policy_cfg=None) -> None:
     """An evaluate config's checks that need no simulator: counts, the protocol, the benchmark's keys,
     the shard and the task spec; with the checkpoint's ``policy_cfg``, that its views, chunk and
     state/action dims fit the task. Raises ConfigError."""
-    from affordvla.simulation.workers import SIM_VENVS
+    # lazy: affordvla_sim's task registry (+20 ms): at the top it made `evaluate --help` (~0.3 s) 14-20% slower
     from affordvla_sim.tasks import make_spec
     from affordvla_sim.worker import GRIPPER_MAPS
 
@@ -171,6 +172,7 @@ def check_eval_config(cfg, policy_cfg=None) -> None:
         ah = policy_cfg.action_head
         if p.execute_steps is not None and p.execute_steps > ah.chunk_size:
             raise ConfigError(f"protocol.execute_steps={p.execute_steps} exceeds the policy's chunk_size={ah.chunk_size}")
+        # lazy: affordvla_sim's task registry (+20 ms): at the top it made `evaluate --help` (~0.3 s) 14-20% slower
         from affordvla_sim.tasks import TASKS
 
         task_cls = TASKS[cfg.task][1]
@@ -180,9 +182,9 @@ def check_eval_config(cfg, policy_cfg=None) -> None:
 
 
 def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
+    # lazy: inference.checkpoint/server import torch and transformers (+4.6 s); `evaluate --help` takes ~0.3 s
     from affordvla.inference.checkpoint import checkpoint_summary, is_checkpoint
     from affordvla.inference.server import server_from_checkpoint
-    from affordvla.simulation.workers import EpisodeJob, WorkerPool, sim_python
 
     t_start = time.perf_counter()
     ckpt_path = Path(cfg.checkpoint)
@@ -210,6 +212,7 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     resolved = OmegaConf.to_container(cfg, resolve=True)
 
+    # lazy: affordvla_sim's task registry (+20 ms): at the top it made `evaluate --help` (~0.3 s) 14-20% slower
     from affordvla_sim.tasks import make_spec, spec_to_dict
 
     spec = spec_to_dict(make_spec(cfg.task, OmegaConf.to_container(cfg.spec)))

@@ -12,7 +12,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from affordvla.config.schema import FitConfig
 from affordvla.errors import CheckpointError
-from affordvla.models.build import CHECKPOINT_KEY, EMA_KEY
+from affordvla.models.build import CHECKPOINT_KEY, EMA_KEY, build_policy
+from affordvla.models.tokenizer import tokenizer_fingerprint
 from affordvla.utils.io import atomic_folder, atomic_path
 
 log = logging.getLogger("affordvla")
@@ -140,9 +141,6 @@ def inference_dtype(name: str, device) -> torch.dtype:
 
 
 def _policy_from(meta: dict[str, Any], state: dict[str, torch.Tensor], where: str, device, dtype: str = "float32"):
-    from affordvla.models.build import build_policy
-    from affordvla.models.tokenizer import tokenizer_fingerprint
-
     lacking = [k for k in ("config", "norm_stats", "tokenizer_fingerprint") if k not in meta]
     if lacking:
         raise CheckpointError(f"{where}: the checkpoint's metadata lacks {lacking}; it cannot be served without "
@@ -262,6 +260,7 @@ def is_deepspeed_checkpoint(path: str | Path) -> bool:
 def consolidate(checkpoint_dir: str | Path, out: str | Path) -> Path:
     """One checkpoint file (fp32 ``state_dict`` + all of Lightning's and affordvla's metadata)
     from a DeepSpeed checkpoint folder, written atomically."""
+    # lazy: the inference side never imports Lightning (tests/test_layout.py); only a DeepSpeed folder needs it
     from lightning.pytorch.utilities.deepspeed import convert_zero_checkpoint_to_fp32_state_dict
 
     checkpoint_dir, out = Path(checkpoint_dir), Path(out)

@@ -430,6 +430,7 @@ def server_from_checkpoint(path: str | Path, host: str = "127.0.0.1", port: int 
                            seed: int = 0, token: str | None = None, dtype: str = "auto", max_batch: int = 8,
                            batch_window_ms: float = 2.0, batch_invariant: bool | None = None) -> PolicyServer:
     """A server for any checkpoint form ``load_policy`` reads (read once)."""
+    # lazy: inference.checkpoint adds transformers (+2.4 s) to `serve --help` (1.9 s)
     from affordvla.inference.checkpoint import load_policy_and_step
 
     policy, cfg, step = load_policy_and_step(path, device=device, dtype=dtype)

@@ -14,6 +14,7 @@ import torch
 
 from affordvla.models.pooling import AffordanceEmbedder, PoolingOutput
 from affordvla.registry import Registry
+from affordvla.segmenters import SEGMENTERS
 
 AFFORDANCE_SOURCES: Registry["AffordanceSource"] = Registry("affordance source")
 
@@ -145,8 +146,6 @@ class OracleAffordance(AffordanceSource):
 def build_affordance_source(name: str, mask_key: str, segmenter: str | None = None) -> AffordanceSource:
     seg = None
     if segmenter is not None:
-        from affordvla.segmenters import SEGMENTERS
-
         if name != "external":
             raise ValueError(f"affordance.segmenter={segmenter!r} applies to affordance.source=external only, not {name!r}")
         seg = SEGMENTERS.get(segmenter)()

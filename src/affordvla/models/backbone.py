@@ -35,7 +35,13 @@ from affordvla.models.tokenizer import (
     VISION_START,
     special_token_ids,
 )
-from affordvla.models.vision_input import VisionInputSpec, merge_window_to_raster, patchify, preprocess_images
+from affordvla.models.vision_input import (
+    VisionInputSpec,
+    build_image_processor,
+    merge_window_to_raster,
+    patchify,
+    preprocess_images,
+)
 
 
 @dataclass
@@ -169,8 +175,6 @@ class Qwen3VLBackbone(nn.Module):
     def save_pretrained(self, path: str | Path) -> None:
         """Write a complete local Qwen3-VL folder (weights, tokenizer, image processor) that
         ``backbone.pretrained_path`` loads. The <AFF> queries live in affordvla checkpoints."""
-        from affordvla.models.vision_input import build_image_processor
-
         self.model.save_pretrained(str(path))
         self.tokenizer.save_pretrained(str(path))
         build_image_processor(self.vision).save_pretrained(str(path))

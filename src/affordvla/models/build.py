@@ -8,6 +8,7 @@ from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
+from transformers import Qwen3VLForConditionalGeneration
 
 from affordvla.config.schema import BACKBONE_DTYPES
 from affordvla.errors import ConfigError
@@ -16,6 +17,7 @@ from affordvla.models.action_head import FlowMatchingActionHead
 from affordvla.models.affordance_head import TwoWayAffordanceDecoder
 from affordvla.models.affordance_source import build_affordance_source
 from affordvla.models.backbone import Qwen3VLBackbone, build_qwen3vl_config, load_qwen3vl_local
+from affordvla.models.fused_vision import fuse_vision_encoder
 from affordvla.models.policy import AffordVLAPolicy
 from affordvla.models.pooling import AffordanceEmbedder
 from affordvla.models.vision_input import VisionInputSpec, check_processor_config
@@ -37,18 +39,15 @@ def build_backbone(cfg: DictConfig, num_aff_queries: int) -> Qwen3VLBackbone:
         arch = OmegaConf.to_container(bb, resolve=True)
         qcfg = build_qwen3vl_config(arch, special_token_ids(tok), max(len(tok), int(bb.embedding_rows or 0)))
         qcfg._attn_implementation = bb.attn_implementation
-        from transformers import Qwen3VLForConditionalGeneration
-
         model = Qwen3VLForConditionalGeneration(qcfg).to(dtype)
     if bb.fused_vision:
-        from affordvla.models.fused_vision import fuse_vision_encoder
-
         fuse_vision_encoder(model.model.visual)
     if bb.gradient_checkpointing:
         model.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
     backbone = Qwen3VLBackbone(model, tok, vision_spec(cfg), num_views=len(cfg.data.views), num_aff_queries=num_aff_queries)
     always_frozen: list[torch.nn.Parameter] = []
     if bb.lora.enabled:
+        # lazy: peft (+0.18 s) is for LoRA backbones only; loading a policy without LoRA never imports it
         from peft import LoraConfig, inject_adapter_in_model
 
         lcfg = LoraConfig(r=bb.lora.r, lora_alpha=bb.lora.alpha, lora_dropout=bb.lora.dropout, target_modules=list(bb.lora.target_modules))

@@ -25,6 +25,11 @@ import types
 import torch
 import torch.nn.functional as F
 from torch import nn
+from transformers.models.qwen3_vl.modeling_qwen3_vl import (
+    Qwen3VLVisionAttention,
+    Qwen3VLVisionPatchEmbed,
+    apply_rotary_pos_emb_vision,
+)
 
 __all__ = ["fuse_vision_encoder", "is_fused"]
 
@@ -38,8 +43,6 @@ def _patch_embed_forward(self, hidden_states: torch.Tensor) -> torch.Tensor:
 
 
 def _make_attention_forward(original):
-    from transformers.models.qwen3_vl.modeling_qwen3_vl import apply_rotary_pos_emb_vision
-
     def forward(self, hidden_states, cu_seqlens, position_embeddings=None, max_seqlen=None, **kwargs):
         impl = getattr(self.config, "_attn_implementation", "sdpa")
         n = hidden_states.shape[0]
@@ -68,8 +71,6 @@ def _make_attention_forward(original):
 def fuse_vision_encoder(visual: nn.Module) -> int:
     """Swap the fused forwards into every vision attention and the patch embedding of ``visual``
     (a ``Qwen3VLVisionModel``). Idempotent; returns the number of modules changed."""
-    from transformers.models.qwen3_vl.modeling_qwen3_vl import Qwen3VLVisionAttention, Qwen3VLVisionPatchEmbed
-
     changed = 0
     for module in visual.modules():
         if getattr(module, _FUSED_ATTR, False):

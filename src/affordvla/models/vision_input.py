@@ -118,10 +118,12 @@ def qwen_image_processor_class():
     """transformers' Qwen2-VL image processor: its PIL backend where the release has one (it needs no
     torchvision, which the training stack does not install), else the torchvision one."""
     try:
+        # lazy: only save_pretrained builds a processor, and on older releases the fallback below imports torchvision
         from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
         return Qwen2VLImageProcessorPil
     except ImportError:  # older releases (the GPU machines' 5.17) ship torchvision beside it
+        # lazy: optional dependency: this backend imports torchvision, which the training stack does not install
         from transformers.models.qwen2_vl.image_processing_qwen2_vl import Qwen2VLImageProcessor
 
         return Qwen2VLImageProcessor

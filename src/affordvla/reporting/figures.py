@@ -15,6 +15,7 @@ from affordvla.utils.io import atomic_path
 
 # ---- outputs ---------------------------------------------------------------------------------
 def write_video(path: Path, frames: np.ndarray, fps: int) -> None:
+    # lazy: evaluate imports this module; av costs +40 ms, over 10% of `evaluate --help` (0.37 s)
     import av
 
     h, w = frames.shape[1] // 2 * 2, frames.shape[2] // 2 * 2
@@ -84,9 +85,11 @@ def read_metrics_csv(path: Path) -> dict[str, list[tuple[int, float]]]:
 
 
 def plot_losses(series: dict, stages: list[dict], path: Path) -> bool:
+    # lazy: matplotlib costs +0.4 s; evaluate (whose --help takes 0.37 s) imports this module and never plots
     import matplotlib
 
     matplotlib.use("Agg")
+    # lazy: as above, and only after the Agg backend is chosen
     import matplotlib.pyplot as plt
 
     keys = [k for k in ("train/loss_act", "train/loss_aff") if k in series]
@@ -139,9 +142,8 @@ def _outline(mask: np.ndarray) -> np.ndarray:
 
 def mask_grid(policy, batch: dict, max_samples: int = 6) -> np.ndarray | None:
     """Held-out frames: GT outline, predicted mask and selected patches, a column per sample."""
+    # lazy: torch costs +1.2 s; evaluate (whose --help takes 0.37 s) imports this module without it
     import torch
-
-    from affordvla.reporting.figures import overlay
 
     n = min(max_samples, len(batch["instruction"]))
     sub = {k: (v[:n] if hasattr(v, "__getitem__") and not isinstance(v, str) else v) for k, v in batch.items()}
@@ -176,6 +178,7 @@ def mask_grid(policy, batch: dict, max_samples: int = 6) -> np.ndarray | None:
 
 
 def mp4_to_gif(mp4: Path, gif: Path, max_frames: int = 80, fps: int = 10) -> bool:
+    # lazy: evaluate imports this module; av costs +40 ms, over 10% of `evaluate --help` (0.37 s)
     import av
     from PIL import Image
 

@@ -32,6 +32,7 @@ from typing import Any, Iterable, Mapping, Optional, Sequence
 
 from affordvla import cli
 from affordvla.errors import ConfigError, InputError
+from affordvla.utils.io import atomic_write_text
 from affordvla.utils.stats import wilson_interval
 
 FORMATS = ("markdown", "latex")
@@ -645,8 +646,6 @@ def _tables(cfg: TablesConfig) -> int:
         parts.append(libero_plus_table(combined["libero_plus"], fmt=cfg.format))
     text = "\n".join(parts)
     if cfg.out:
-        from affordvla.utils.io import atomic_write_text
-
         atomic_write_text(Path(cfg.out), text)
     print(text)
     return 0

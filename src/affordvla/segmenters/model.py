@@ -68,6 +68,7 @@ class ModelSegmenter(Segmenter):
         self.model_path = path.resolve()
         self.threshold = threshold
 
+        # lazy: `annotate --help` (2.1 s) imports this module (segmenters registers it) and answers without transformers (+0.5 s)
         from transformers import AutoConfig, AutoImageProcessor
 
         config = AutoConfig.from_pretrained(str(path), local_files_only=True)
@@ -79,6 +80,7 @@ class ModelSegmenter(Segmenter):
         self.family = family
         self.image_processor = AutoImageProcessor.from_pretrained(str(path), local_files_only=True)
         if family == "clipseg":
+            # lazy: `annotate --help` (2.1 s) imports this module (segmenters registers it) and answers without transformers (+0.5 s)
             from transformers import AutoTokenizer, CLIPSegForImageSegmentation
 
             self.model = CLIPSegForImageSegmentation.from_pretrained(str(path), local_files_only=True)
@@ -87,6 +89,7 @@ class ModelSegmenter(Segmenter):
             self.prompted = True
             self.label_id = None
         else:
+            # lazy: `annotate --help` (2.1 s) imports this module (segmenters registers it) and answers without transformers (+0.5 s)
             from transformers import AutoModelForSemanticSegmentation
 
             try:
@@ -186,6 +189,7 @@ class ModelSegmenter(Segmenter):
 def _tiny_clipseg_tokenizer(max_length: int):
     from tokenizers import processors
 
+    # lazy: models.tokenizer imports transformers (+0.8 s), which `annotate --help` (2.1 s) never imports
     from affordvla.models.tokenizer import IM_START, PAD_TOKEN, build_offline_tokenizer
 
     tok = build_offline_tokenizer()
@@ -211,6 +215,7 @@ def build_tiny_clipseg(path: str | Path, seed: int = 0, *, image_size: int = 64,
     ``<|im_start|>`` as bos and ``<|endoftext|>`` as eos / pad (ids set in the text config).
     Returns ``path``.
     """
+    # lazy: `annotate --help` (2.1 s) imports this module (segmenters registers it) and answers without transformers (+0.5 s)
     from transformers import CLIPSegConfig, CLIPSegForImageSegmentation, ViTImageProcessor
 
     if image_size % patch_size:

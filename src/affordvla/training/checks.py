@@ -31,7 +31,9 @@ from affordvla.errors import ConfigError
 from affordvla.models.affordance_source import AFFORDANCE_SOURCES, build_affordance_source
 from affordvla.models.build import vision_spec
 from affordvla.models.pooling import POOLING
+from affordvla.segmenters import SEGMENTERS
 from affordvla.training.schedule import TrainingSchedule
+from affordvla.training.sim_eval import RESERVED_KEYS
 
 log = logging.getLogger("affordvla")
 _WARNED: set[tuple[str, str]] = set()  # one warning per process and combination
@@ -54,8 +56,6 @@ def check_fit_config(cfg: DictConfig, check_data_paths: bool = True) -> Training
     check_affordance_head(cfg.affordance_head)
 
     if cfg.affordance.segmenter is not None:
-        from affordvla.segmenters import SEGMENTERS
-
         choice("affordance.segmenter", cfg.affordance.segmenter, SEGMENTERS.names())
         # at inference the segmenter sees only the observation: no recorded masks, no options
         choice("affordance.segmenter (one that runs on an observation alone)", cfg.affordance.segmenter, ("color_prompt",))
@@ -131,8 +131,6 @@ def _check_schedule_name(name: str, schedule: TrainingSchedule) -> None:
 
 def _check_sim_eval_overrides(se: DictConfig, key: str = "callbacks.sim_eval") -> None:
     """Extra evaluator arguments must be key=value and leave the callback's own keys alone."""
-    from affordvla.training.sim_eval import RESERVED_KEYS
-
     for o in se.overrides:
         name = str(o).split("=", 1)[0].lstrip("+~")
         if "=" not in str(o):

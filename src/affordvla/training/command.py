@@ -25,6 +25,7 @@ from affordvla import cli
 from affordvla.config.schema import FitConfig
 from affordvla.config.store import compose_config, config_dir, experiment_files, register_configs
 from affordvla.training.checks import check_fit_config
+from affordvla.training.fit import rank_zero, run
 from affordvla.errors import ConfigError, InputError
 
 
@@ -115,9 +116,6 @@ def _fit(cfg: DictConfig, args: Sequence[str]) -> int:
 
 
 def _task(cfg: DictConfig, schedule) -> int:
-    # import here: `fit --help` and a mistyped key answer without importing torch and Lightning
-    from affordvla.training.fit import rank_zero, run
-
     try:
         result = run(cfg, Path(HydraConfig.get().runtime.output_dir), schedule=schedule)
     except InputError as exc:

@@ -27,6 +27,11 @@ import os
 import torch
 from torch import nn
 
+try:
+    from torch._dynamo import utils as _dynamo_utils
+except ImportError:  # pragma: no cover - torch without dynamo
+    _dynamo_utils = None
+
 from affordvla.config.schema import COMPILE_MODES, COMPILE_PARTS
 
 #: part -> the (module, method) pairs compiled. The action head's network (``_velocity``) is compiled,
@@ -97,9 +102,8 @@ def is_compiled(module: nn.Module, method: str = "forward") -> bool:
 def compile_seconds() -> float:
     """Seconds dynamo and inductor spent compiling in this process so far (forward graphs and the
     backward graphs compiled at their first backward)."""
-    try:
-        from torch._dynamo.utils import compilation_time_metrics
-    except ImportError:  # pragma: no cover - torch without dynamo
+    if _dynamo_utils is None:  # pragma: no cover - torch without dynamo
         return 0.0
+    compilation_time_metrics = _dynamo_utils.compilation_time_metrics
     keys: Iterable[str] = ("_compile.compile_inner", "backward._backward_impl")
     return float(sum(sum(compilation_time_metrics.get(k, ())) for k in keys))

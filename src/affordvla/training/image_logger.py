@@ -13,6 +13,8 @@ import warnings
 
 import lightning as L
 
+from affordvla.reporting.figures import mask_grid
+
 log = logging.getLogger("affordvla")
 
 
@@ -24,8 +26,6 @@ class MaskImageLogger(L.Callback):
                                 dataloader_idx: int = 0) -> None:
         if batch_idx != 0 or trainer.sanity_checking or not trainer.is_global_zero or not trainer.loggers:
             return
-        from affordvla.reporting.figures import mask_grid
-
         try:
             grid = mask_grid(pl_module.policy, batch, self.max_samples)
         except Exception as exc:  # noqa: BLE001 - an image is never worth a failed run

@@ -52,6 +52,7 @@ from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 import lightning as L
+import torch
 
 from affordvla.config.schema import SimEvalConfig
 from affordvla.utils.proc import forget_at_exit, guarded_argv, kill_at_exit, kill_process_group, open_log, spawn, tail
@@ -490,8 +491,6 @@ class SimEvalCallback(L.Callback):
             return
         self._latest_logged_step = step
         try:
-            import torch
-
             for k, v in metrics.items():  # the newest step's result, e.g. for fit's metrics.json
                 trainer.callback_metrics[k] = torch.tensor(v)
         except Exception:  # noqa: BLE001 - best effort only

@@ -23,6 +23,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from lightning.fabric.utilities.seed import reset_seed
+from lightning.pytorch.accelerators import CPUAccelerator
 from lightning.pytorch.strategies import DDPStrategy, DeepSpeedStrategy
 
 from affordvla.utils.io import folder_temp, swap_folder
@@ -34,8 +36,6 @@ class AffordDeepSpeedStrategy(DeepSpeedStrategy):
     strategy_name = "affordvla_deepspeed"
 
     def _on_cpu(self) -> bool:
-        from lightning.pytorch.accelerators import CPUAccelerator
-
         return isinstance(self.accelerator, CPUAccelerator)
 
     def setup_environment(self) -> None:
@@ -47,8 +47,6 @@ class AffordDeepSpeedStrategy(DeepSpeedStrategy):
     def setup_distributed(self) -> None:
         if not self._on_cpu():
             return super().setup_distributed()
-        from lightning.fabric.utilities.seed import reset_seed
-
         reset_seed()
         self.set_world_ranks()
         self._init_deepspeed_distributed()

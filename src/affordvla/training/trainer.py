@@ -3,29 +3,37 @@ logging, sim evaluation) and the strategy (DeepSpeed ZeRO on GPU/CPU, DDP)."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
+import lightning as L
+from lightning.pytorch import loggers as pl_loggers
+from lightning.pytorch.callbacks import LearningRateMonitor
+from lightning.pytorch.strategies import DDPStrategy
 from omegaconf import DictConfig, OmegaConf
+
+from affordvla.training.ema import WeightEMA
+from affordvla.training.image_logger import MaskImageLogger
+from affordvla.training.loggers import ResumableCSVLogger
+from affordvla.training.precision import precision_plugin
+from affordvla.training.progress import PhaseTimer, StageProgressBar
+from affordvla.training.resume import AtomicCheckpointIO, ExactResume, StepCheckpoint
+from affordvla.training.sim_eval import SimEvalCallback
+from affordvla.training.strategies import build_deepspeed_strategy
 
 
 def build_loggers(cfg: DictConfig, run_dir: Path, resume: dict[str, Any] | None = None) -> list:
     """The configured logger. ``resume`` (:func:`affordvla.training.resume.stored_run_info` of the
     checkpoint being resumed): the CSV log continues after the checkpoint's step, wandb reopens its run id."""
-    from lightning.pytorch import loggers as pl_loggers
-
     name = cfg.logger.name
     if name == "none":
         return []
     resume = resume or {}
     if name == "csv":
-        from affordvla.training.loggers import ResumableCSVLogger
-
         return [ResumableCSVLogger(save_dir=str(run_dir), name="logs", version="", resume_step=resume.get("global_step"))]
     if name == "tensorboard":
         return [pl_loggers.TensorBoardLogger(save_dir=str(run_dir), name="tb", version="")]
-    import os
-
     offline = (not wandb_logged_in()) if cfg.logger.offline is None else bool(cfg.logger.offline)
     os.environ.setdefault("WANDB_DIR", str(run_dir))
     run_id = (resume.get("logger_ids") or {}).get("WandbLogger")
@@ -49,8 +57,6 @@ def build_loggers(cfg: DictConfig, run_dir: Path, resume: dict[str, Any] | None 
 
 def wandb_logged_in() -> bool:
     """A wandb API key in the environment or a ``wandb login`` entry in ~/.netrc."""
-    import os
-
     if os.environ.get("WANDB_API_KEY"):
         return True
     netrc = Path(os.environ.get("NETRC", Path.home() / ".netrc"))
@@ -61,10 +67,6 @@ def wandb_logged_in() -> bool:
 
 
 def build_callbacks(cfg: DictConfig, run_dir: Path, checkpointing: bool = True) -> list:
-    from lightning.pytorch.callbacks import LearningRateMonitor
-
-    from affordvla.training.resume import StepCheckpoint
-
     cb = cfg.callbacks
     callbacks: list = []
     if checkpointing:
@@ -79,24 +81,14 @@ def build_callbacks(cfg: DictConfig, run_dir: Path, checkpointing: bool = True) 
     if cb.lr_monitor and cfg.logger.name != "none":
         callbacks.append(LearningRateMonitor(logging_interval="step"))  # one curve per param group (part)
     if cfg.logger.log_images and cfg.logger.name in ("wandb", "tensorboard"):
-        from affordvla.training.image_logger import MaskImageLogger
-
         callbacks.append(MaskImageLogger())
-    from affordvla.training.progress import PhaseTimer, StageProgressBar
-
-    from affordvla.training.resume import ExactResume
-
     callbacks.append(ExactResume())
     if cfg.optim.ema.enabled:
-        from affordvla.training.ema import WeightEMA
-
         callbacks.append(WeightEMA(cfg.optim.ema))
     callbacks.append(PhaseTimer(run_dir))
     if cfg.trainer.enable_progress_bar:
         callbacks.append(StageProgressBar())
     if cb.sim_eval.enabled:
-        from affordvla.training.sim_eval import SimEvalCallback
-
         callbacks.append(SimEvalCallback(cb.sim_eval, run_dir))
     return callbacks
 
@@ -104,27 +96,17 @@ def build_callbacks(cfg: DictConfig, run_dir: Path, checkpointing: bool = True) 
 def build_trainer(cfg: DictConfig, run_dir: Path, extra_callbacks: tuple = (), checkpointing: bool = True,
                   resume: dict[str, Any] | None = None, **overrides):
     """A Lightning Trainer from ``cfg.trainer``; ``extra_callbacks`` are appended to the configured ones."""
-    import lightning as L
-
     t = cfg.trainer
     strategy: Any = t.strategy
     plugins: list = []
     if strategy == "deepspeed":
-        from affordvla.training.strategies import build_deepspeed_strategy
-
         strategy = build_deepspeed_strategy(t)  # DeepSpeed writes its own (atomic, see there) checkpoint folders
     else:
-        from affordvla.training.resume import AtomicCheckpointIO
-
         plugins.append(AtomicCheckpointIO())
         if isinstance(strategy, str) and strategy.startswith("ddp") and any(st.freeze for st in cfg.schedule.stages):
             # stages freeze parts after DDP wraps the model: frozen parameters get no gradient
-            from lightning.pytorch.strategies import DDPStrategy
-
             start = "spawn" if "spawn" in strategy else "popen"
             strategy = DDPStrategy(find_unused_parameters=True, start_method=start)
-    from affordvla.training.precision import precision_plugin
-
     precision = precision_plugin(str(t.precision), deepspeed=t.strategy == "deepspeed")
     if precision is not None:  # the batch stays fp32 (see affordvla.training.precision)
         plugins.append(precision)

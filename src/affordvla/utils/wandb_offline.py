@@ -50,6 +50,7 @@ def _payloads(data: bytes) -> Iterator[bytes]:
 
 def read_run(path: str | Path) -> dict[str, Any]:
     """``{"run_id", "config", "history": [{key: value}], "summary": {...}}`` of an offline run file."""
+    # lazy: optional dependency (pip install affordvla[wandb]); the module itself is stdlib-only
     from wandb.proto import wandb_internal_pb2 as pb
 
     out: dict[str, Any] = {"run_id": None, "config": {}, "history": [], "summary": {}}

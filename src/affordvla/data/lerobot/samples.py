@@ -23,7 +23,7 @@ from PIL import Image
 from torch.utils.data import Dataset
 
 from affordvla.config.schema import DatasetSourceConfig, ModalityConfig
-from affordvla.data.lerobot import DatasetFormatError, DatasetFrameError, LeRobotReader
+from affordvla.data.lerobot import DatasetFormatError, DatasetFrameError, LeRobotReader, VideoDecoder
 from affordvla.data.normalize import stats_from_arrays
 from affordvla.utils.masks import faint_pixels, mask_from_image, read_mask
 
@@ -238,8 +238,6 @@ def check_video_frames(reader: LeRobotReader, key: str, rep: ValidationReport) -
     """Every frame of every episode must have a video frame at its timestamp (packets are indexed,
     not decoded). An episode whose frame count disagrees with its video is one problem; its
     unmatched rows go to ``bad_rows``."""
-    from affordvla.data.lerobot import VideoDecoder
-
     decoders: dict[Path, VideoDecoder] = {}
     unreadable: dict[Path, str] = {}
     for ep in reader.episodes:

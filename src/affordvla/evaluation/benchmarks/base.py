@@ -14,6 +14,7 @@ from typing import Any, ClassVar
 
 from affordvla.errors import ConfigError
 from affordvla.registry import Registry
+from affordvla.utils.io import atomic_write_text
 
 #: the evaluate keys that select a benchmark's episodes; a benchmark names those it reads
 PLAN_KEYS = ("suite", "tasks", "categories", "tasks_per_category", "classification")
@@ -51,6 +52,7 @@ class Benchmark:
     def episodes(self, cfg, plan: Any, spec: dict[str, Any], python: Path) -> list[dict[str, Any]]:
         """Every episode of the evaluation, in order, each with ``id`` and ``seed``. A task class
         that lists its own episodes (``plan_episodes``: SimplerEnv's scenes per env) is asked."""
+        # lazy: affordvla_sim's task registry (+20 ms): at the top it made `evaluate --help` (~0.3 s) 14-20% slower
         from affordvla_sim.tasks import TASKS
 
         planner = getattr(TASKS[self.task][1], "plan_episodes", None)
@@ -101,8 +103,6 @@ def suite_horizons(cfg, suites: list[str]) -> dict[str, int]:
 def write_tables(out: Path, report: dict[str, Any]) -> None:
     """``table.md`` and ``table.tex`` beside results.json: our row under the paper's, as the
     report's benchmark renders it (LIBERO, SimplerEnv, LIBERO-Plus; none for single-task sims)."""
-    from affordvla.utils.io import atomic_write_text
-
     bench = benchmark_for(str(report.get("task")))
     for fmt, name in (("markdown", "table.md"), ("latex", "table.tex")):
         parts = bench.tables(report, fmt)

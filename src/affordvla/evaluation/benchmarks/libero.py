@@ -24,6 +24,7 @@ class LiberoBenchmark(Benchmark):
 
     def plan(self, cfg) -> SuitePlan:
         self.check_keys(cfg)
+        # lazy: affordvla_sim's task registry (+20 ms): at the top it made `evaluate --help` (~0.3 s) 14-20% slower
         from affordvla_sim.tasks.libero import INIT_STATES_PER_TASK, SUITES, resolve_suites
 
         suite = OmegaConf.to_container(cfg.suite) if OmegaConf.is_config(cfg.suite) else cfg.suite
@@ -62,6 +63,7 @@ class LiberoBenchmark(Benchmark):
         return {"libero": {COLUMNS[k]: v for k, v in per_suite.items() if k in COLUMNS}}
 
     def tables(self, report: dict[str, Any], fmt: str) -> list[str]:
+        # lazy: reporting.tables costs ~50 ms, over 10% of `evaluate --help` (~0.3 s), which renders no table
         from affordvla.reporting.tables import libero_table
 
         return [libero_table(report["libero"], fmt=fmt)] if report.get("libero") else []

@@ -10,8 +10,10 @@ from typing import Any
 
 from omegaconf import OmegaConf
 
+from affordvla.config.store import project_root
 from affordvla.errors import ConfigError
 from affordvla.evaluation.benchmarks.base import BENCHMARKS, Benchmark, suite_horizons
+from affordvla.simulation.workers import sim_env
 
 
 def _listify(value: Any) -> Any:
@@ -43,8 +45,7 @@ def select_plus_tasks(catalogue: list[dict], plan: dict[str, Any], per_category:
 
 def plus_catalogue(python: Path, classification: str | None) -> dict[str, Any]:
     """The LIBERO-Plus task list with categories, from the installed package (in the LIBERO venv)."""
-    from affordvla.config.store import project_root
-    from affordvla.simulation.workers import sim_env
+    # lazy: affordvla_sim's task registry (+20 ms): at the top it made `evaluate --help` (~0.3 s) 14-20% slower
     from affordvla_sim.tasks.libero_plus import resolve_classification
 
     path = resolve_classification(classification, project_root())
@@ -68,6 +69,7 @@ class LiberoPlusBenchmark(Benchmark):
 
     def plan(self, cfg) -> dict[str, Any]:
         """{"suites", "categories", "max_steps": {suite: n}}."""
+        # lazy: affordvla_sim's task registry (+20 ms): at the top it made `evaluate --help` (~0.3 s) 14-20% slower
         from affordvla_sim.tasks.libero_plus import CATEGORIES, SUITES
 
         if cfg.tasks is not None:
@@ -84,6 +86,7 @@ class LiberoPlusBenchmark(Benchmark):
         return {"suites": suites, "categories": categories, "max_steps": suite_horizons(cfg, suites)}
 
     def run_name(self, cfg, plan: dict[str, Any]) -> str:
+        # lazy: affordvla_sim's task registry (+20 ms): at the top it made `evaluate --help` (~0.3 s) 14-20% slower
         from affordvla_sim.tasks.libero_plus import CATEGORIES
 
         return str(cfg.sim) if plan["categories"] == list(CATEGORIES) else f"{cfg.sim}-{'+'.join(plan['categories'])}"
@@ -109,6 +112,7 @@ class LiberoPlusBenchmark(Benchmark):
 
     def entries(self, summary: dict[str, Any], episodes: list[dict], results: dict[int, dict]) -> dict[str, Any]:
         """Per category: its counts, or {"status": "assets missing", "fix": ...}, or "not run"."""
+        # lazy: affordvla_sim's task registry (+20 ms): at the top it made `evaluate --help` (~0.3 s) 14-20% slower
         from affordvla_sim.tasks.libero_plus import ASSETS_FIX, ASSETS_FIX_LINK
 
         cats: dict[str, list[int]] = {}
@@ -128,6 +132,7 @@ class LiberoPlusBenchmark(Benchmark):
         return {"libero_plus": entries}
 
     def tables(self, report: dict[str, Any], fmt: str) -> list[str]:
+        # lazy: reporting.tables costs ~50 ms, over 10% of `evaluate --help` (~0.3 s), which renders no table
         from affordvla.reporting.tables import libero_plus_table
 
         return [libero_plus_table(report["libero_plus"], fmt=fmt)] if report.get("libero_plus") else []

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from affordvla.evaluation.benchmarks.base import BENCHMARKS, Benchmark
+from affordvla.evaluation.summary import rate
 
 #: the paper's four SimplerEnv columns, by ManiSkill env id
 COLUMNS = {"PutSpoonOnTableClothInScene-v1": "put_spoon", "PutCarrotOnPlateInScene-v1": "put_carrot",
@@ -16,8 +17,6 @@ class SimplerBridgeBenchmark(Benchmark):
     report_keys = ("simpler",)
 
     def entries(self, summary: dict[str, Any], episodes: list[dict], results: dict[int, dict]) -> dict[str, Any]:
-        from affordvla.evaluation.summary import rate
-
         per_env: dict[str, dict[str, Any]] = {}
         for e in episodes:
             col = COLUMNS.get(str(e.get("env_id")))
@@ -30,6 +29,7 @@ class SimplerBridgeBenchmark(Benchmark):
         return {"simpler": {k: rate(v) for k, v in per_env.items()}}
 
     def tables(self, report: dict[str, Any], fmt: str) -> list[str]:
+        # lazy: reporting.tables costs ~50 ms, over 10% of `evaluate --help` (~0.3 s), which renders no table
         from affordvla.reporting.tables import simpler_table
 
         return [simpler_table(report["simpler"], fmt=fmt)] if report.get("simpler") else []
