@@ -8,7 +8,7 @@ export TRANSFORMERS_OFFLINE := 1
 export WANDB_MODE ?= offline
 export TOKENIZERS_PARALLELISM := false
 
-.PHONY: setup setup-benchmarks sim-venv libero-venv maniskill-venv libero-plus-assets test test-all demo demo-spread demo-ablations ablate-tiny reproduce-cpu bench bench-train bench-loader lerobot-venv gpu-wheels gpu-check compat clean
+.PHONY: setup setup-benchmarks sim-venv libero-venv maniskill-venv libero-plus-assets test test-all demo demo-spread demo-ablations ablate-tiny reproduce-cpu record-libero libero-spatial-cpu reproduce-libero-cpu bench bench-train bench-loader lerobot-venv gpu-wheels gpu-check compat clean
 
 setup: $(STAMP) sim-venv
 
@@ -82,6 +82,30 @@ reproduce-cpu: setup
 	  rc=$$?; mkdir -p benchmarks/results/reproduce_cpu; \
 	  cp runs/ablate/integration_cpu/table.md runs/ablate/integration_cpu/table.tex runs/ablate/integration_cpu/results.json \
 	    benchmarks/results/reproduce_cpu/ && echo "table: benchmarks/results/reproduce_cpu/table.md"; exit $$rc
+
+# LIBERO at CPU scale (configs/scale/cpu_libero.yaml). The scripted expert records 20 episodes per task
+# of a suite in LIBERO's own envs (~70 min a suite on 2 cores; reused by fingerprint); SUITE=libero_object
+SUITE ?= libero_spatial
+record-libero: setup libero-venv
+	$(PY) -m affordvla.record task=libero suite=$(SUITE) episodes=20 workers=2 seed=0 spec.renderer=fast spec.camera_size=128
+
+# one run: record (or reuse) LIBERO-Spatial, train the full method, evaluate on the official init states
+libero-spatial-cpu: setup libero-venv
+	$(PY) -m affordvla.fit experiment=libero_spatial_cpu
+
+# the integration rows on LIBERO-Spatial (2 seeds each, 100 official init states per seed), then the full
+# method and the no-affordance row on LIBERO-Object; tables, figures and results.json are copied to
+# benchmarks/results/reproduce_libero_cpu/ (hours on 2 cores; rerunning continues where it stopped)
+reproduce-libero-cpu: setup libero-venv
+	$(PY) -m affordvla.ablate table=integration_cpu preset=cpu_libero seeds=$(REPRO_SEEDS) runs_dir=runs/ablate_libero_spatial; \
+	  rc=$$?; d=benchmarks/results/reproduce_libero_cpu; mkdir -p $$d/spatial $$d/object; \
+	  cp runs/ablate_libero_spatial/integration_cpu/table.md runs/ablate_libero_spatial/integration_cpu/results.json $$d/spatial/; \
+	  cp runs/ablate_libero_spatial/integration_cpu/figure.png $$d/spatial/ 2>/dev/null; \
+	  $(PY) -m affordvla.ablate table=integration_cpu preset=cpu_libero_object seeds=$(REPRO_SEEDS) \
+	    rows=[ablation_no_affordance,ablation_afford_vla] runs_dir=runs/ablate_libero_object; rc2=$$?; \
+	  cp runs/ablate_libero_object/integration_cpu/table.md runs/ablate_libero_object/integration_cpu/results.json $$d/object/; \
+	  cp runs/ablate_libero_object/integration_cpu/figure.png $$d/object/ 2>/dev/null; \
+	  echo "tables: $$d/{spatial,object}/table.md"; exit $$(( rc || rc2 ))
 
 bench: setup
 	$(PY) benchmarks/bench_step_latency.py

@@ -65,42 +65,56 @@ def _episode_paths(out_dir: Path, ep_id: int) -> tuple[Path, Path]:
     return d / f"{ep_id:06d}.json", d / f"{ep_id:06d}.npz"
 
 
-def record_episode(task, name: str, seed: int, noise: float, steps_after_success: int) -> tuple[dict, dict]:
-    task.reset(seed)
+def record_episode(task, name: str, seed: int, noise: float, steps_after_success: int,
+                   scene: dict | None = None) -> tuple[dict, dict]:
+    task.reset(seed, **(scene or {}))
+    spec = task.spec
+    # the state the episode starts from (LIBERO: the layout of its fixed init states), before settling
+    init_state = task.sim_state() if hasattr(task, "sim_state") else None
+    noop = np.zeros(task.action_dim)
+    noop[-1] = -1.0
+    for _ in range(int(getattr(spec, "wait_steps", 0))):  # no-op steps while the objects settle (LIBERO)
+        task.step(noop)
     # DART-style noise: the executed translation is perturbed, the recorded label is the clean
     # expert action at the state reached, so the data shows how to recover from off-nominal states
     expert = make_expert(name, task)
     rng = np.random.default_rng(seed + 1_000_003)
-    views = tuple(task.spec.cameras)
+    views = tuple(spec.cameras)
+    turn = bool(getattr(task, "record_rotate_180", False))  # LIBERO: the datasets' frames are turned 180 degrees
     frames: dict[str, list] = {v: [] for v in views}
     masks: dict[str, list] = {v: [] for v in views}
     states, actions = [], []
     t0 = time.perf_counter()
     after = -1
-    for _ in range(task.spec.horizon):
+    for _ in range(int(getattr(spec, "record_horizon", 0) or spec.horizon)):
         imgs, msk = task.render(views), task.target_masks(views)
         action = expert.act()
         executed = action.copy()
         if noise > 0:
             executed[:3] = np.clip(executed[:3] + rng.normal(0.0, noise, 3), -1.0, 1.0)
         for v in views:
-            frames[v].append(imgs[v])
-            masks[v].append(msk[v])
+            frames[v].append(np.ascontiguousarray(imgs[v][::-1, ::-1]) if turn else imgs[v])
+            masks[v].append(np.ascontiguousarray(msk[v][::-1, ::-1]) if turn else msk[v])
         states.append(task.state())
         actions.append(action.astype(np.float32))
         task.step(executed)
-        if after < 0 and task.success():
-            after = 0
-        if after >= 0:
-            if after >= steps_after_success:
-                break
-            after += 1
+        # done once the predicate has held for steps_after_success more steps (LIBERO's can hold for a
+        # step while a released object still moves: such a flicker does not end the episode)
+        after = after + 1 if task.success() else -1
+        if after >= steps_after_success:
+            break
     arrays = {f"image.{v}": np.stack(frames[v]) for v in views}
     arrays.update({f"mask.{v}": np.stack(masks[v]) for v in views})
     arrays["state"] = np.stack(states)
     arrays["action"] = np.stack(actions)
+    if init_state is not None:
+        arrays["init_state"] = np.asarray(init_state, dtype=np.float64)
     info = {"seed": seed, "instruction": task.instruction, "success": task.success(),
             "steps": len(actions), "wall_s": time.perf_counter() - t0}
+    if getattr(expert, "phase", None) is not None:
+        info["expert_phase"] = str(expert.phase)  # where a failed expert stopped
+    if getattr(expert, "reasons", None):
+        info["expert_notes"] = list(expert.reasons)
     return info, arrays
 
 
@@ -259,7 +273,7 @@ def run_job(job: dict) -> int:
             js, npz = _episode_paths(out_dir, ep_id)
             if mode == "record":
                 info, arrays = record_episode(task, name, seed, float(job.get("expert_noise", 0.0)),
-                                              int(job.get("steps_after_success", 3)))
+                                              int(job.get("steps_after_success", 3)), scene)
             else:
                 protocol = dict(job["protocol"])
                 if e.get("max_steps") is not None:

@@ -502,3 +502,22 @@ def test_cpu_preset_is_the_demo(compose):
     assert [r.experiment for r in T.ABLATIONS["integration_cpu"].rows][-1] == "ablation_afford_vla"
     for r in T.ABLATIONS["integration_cpu"].rows:
         check_fit_config(compose(f"experiment={r.experiment}", *preset_overrides(preset, r.experiment), scale=False))
+
+
+def test_ablation_figure_draws_rows_with_results_and_skips_without(tmp_path):
+    from affordvla.reporting.figures import ablation_figure
+    from affordvla.reporting.tables import ABLATIONS, SeedResult
+
+    table = ABLATIONS["integration_cpu"]
+    res = {"ablation_afford_vla": [SeedResult(seed=0, train="ok", sim="ok", successes=40, episodes=50),
+                                   SeedResult(seed=1, train="ok", sim="ok", successes=45, episodes=50)],
+           "ablation_no_affordance": [SeedResult(seed=0, train="ok")]}  # trained, not evaluated
+    path = tmp_path / "figure.png"
+    assert ablation_figure(table, res, path, sim="libero", setting="test")
+    from PIL import Image
+
+    with Image.open(path) as im:
+        assert im.size[0] > 400 and im.size[1] > 200
+    assert not ablation_figure(table, {"ablation_no_affordance": [SeedResult(seed=0, train="ok")]},
+                               tmp_path / "none.png", sim="libero")
+    assert not (tmp_path / "none.png").exists()

@@ -30,7 +30,7 @@ def _defaults(path: Path) -> dict[str, str]:
 
 def test_scales_are_the_documented_four_and_name_themselves(compose):
     scales = sorted(p.stem for p in (config_dir() / "scale").glob("*.yaml"))
-    assert scales == ["cpu", "paper", "smoke", "tiny"]
+    assert scales == ["cpu", "cpu_libero", "cpu_libero_object", "paper", "smoke", "tiny"]
     for s in scales:
         cfg = compose(f"scale={s}", scale=False)
         assert cfg.scale.name == s and cfg.scale.description
@@ -95,7 +95,7 @@ def test_paper_scale_without_weights_stops_before_any_work_naming_scale_cpu(tmp_
 def test_presets_and_sweeps_select_a_scale_not_override_lists():
     for p in sorted((config_dir() / "ablate").glob("*.yaml")):
         preset = yaml.safe_load(p.read_text())
-        assert preset["scale"] in ("paper", "cpu", "tiny", "smoke"), p.name
+        assert preset["scale"] in ("paper", "cpu", "cpu_libero", "cpu_libero_object", "tiny", "smoke"), p.name
         assert not preset.get("fit"), f"{p.name}: a preset selects a scale; its settings live in configs/scale/"
     cpu = yaml.safe_load((ROOT / "ablations" / "integration_cpu.sweep.yaml").read_text())
     assert "scale=cpu" in cpu["command"]

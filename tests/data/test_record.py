@@ -118,8 +118,8 @@ def test_ensure_dataset_regenerates_a_mismatch_and_drops_failed_episodes(recorde
     (["spec.num_objects=two"], "spec.num_objects='two': expected an integer"),
     (["spec.colours=[red,pink,blue]"], "unknown colours ['pink']"),
     (["episodes=0"], "episodes=0"),
-    (["colour=red"], "unknown key 'colour'; valid keys: task, episodes"),
-    (["task=stack_cubes"], "unknown task 'stack_cubes'; valid tasks: pick_cube"),
+    (["colour=red"], "unknown key 'colour'; valid keys: task, suite, tasks, episodes"),
+    (["task=stack_cubes"], "unknown task 'stack_cubes'; valid tasks: libero, pick_cube"),
     (["fps=30"], "fps must equal"),
     (["codec=mpeg2"], "codec='mpeg2'"),
 ])

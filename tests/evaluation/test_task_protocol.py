@@ -33,7 +33,7 @@ def test_every_task_and_expert_class_keeps_the_protocol(name):
 
 
 def test_recordable_tasks_are_those_with_a_scripted_expert():
-    assert task_names(recordable=True) == ["pick_cube"]
+    assert task_names(recordable=True) == ["libero", "pick_cube"]  # LIBERO: libero_spatial, libero_object
 
 
 def test_libero_plus_extends_libero_instead_of_redeclaring_it():

@@ -52,6 +52,7 @@ from omegaconf import OmegaConf
 
 from affordvla import cli
 from affordvla.errors import ConfigError
+from affordvla.reporting.figures import ablation_figure
 from affordvla.reporting.tables import ABLATIONS, SeedResult, ablation_table
 from affordvla.utils.io import atomic_write_text
 from affordvla.utils.proc import run_logged, tail
@@ -321,7 +322,9 @@ def _sim_from_result(res: Any, sim: str, trials: int) -> tuple[int, int] | None:
     eps, succ = res.get("episodes"), res.get("successes")
     if not isinstance(eps, int) or not isinstance(succ, int) or eps < 1:
         return None
-    requested = len(res.get("seeds") or []) or eps
+    # ``trials``: episodes in all, or per task for suite sims (LIBERO: trials x tasks episodes);
+    # results written before it was recorded: the number of episodes planned
+    requested = res.get("trials") if isinstance(res.get("trials"), int) else (len(res.get("seeds") or []) or eps)
     if requested != trials:
         return None
     return succ, eps
@@ -463,6 +466,10 @@ def write_outputs(settings: Settings, results: dict[str, list[SeedResult]]) -> P
                "trials": settings.trials, "seeds": list(settings.cfg.seeds),
                "rows": {k: [r.to_dict() for r in v] for k, v in results.items()}}
     atomic_write_text(out / "results.json", json.dumps(payload, indent=1))
+    cfg = settings.cfg
+    setting = f"{settings.preset_name} preset, seeds {list(cfg.seeds)}"
+    if not ablation_figure(ABLATIONS[cfg.table], results, out / "figure.png", sim=settings.sim, setting=setting):
+        (out / "figure.png").unlink(missing_ok=True)  # no row evaluated: no figure (not an old one)
     return out
 
 
@@ -490,7 +497,8 @@ def _ablate(cfg: AblateConfig) -> int:
     out = write_outputs(settings, results)
     md, _ = render(settings, results)
     print(md)
-    print(f"[ablate] wrote {out / 'table.md'}, {out / 'table.tex'}, {out / 'results.json'}")
+    print(f"[ablate] wrote {out / 'table.md'}, {out / 'table.tex'}, {out / 'results.json'}"
+          + (f", {out / 'figure.png'}" if (out / "figure.png").is_file() else ""))
     failed = [r for rs in results.values() for r in rs if r.train == "failed" or r.sim == "failed"]
     return 1 if failed else 0
 

@@ -571,7 +571,9 @@ class RecordConfig:
     """Arguments of ``python -m affordvla.record``, and (with ``enabled``) fit's ``record`` section."""
 
     task: str = option("pick_cube", "sim task (affordvla_sim.tasks.task_names(recordable=True))")
-    episodes: int = option(50, "expert episodes to run (ids 0..N-1)")
+    suite: Optional[str] = option(None, "task=libero: the suite to record (libero_spatial, libero_object)")
+    tasks: Optional[List[int]] = option(None, "task=libero: the suite's task ids (null: all 10)")
+    episodes: int = option(50, "expert episodes to run (ids 0..N-1; task=libero: per task)")
     out: str = option("", "dataset folder (default <project root>/data/<task>)")
     workers: int = option(2, "simulator worker processes")
     seed: int = option(0, "episode i draws its scene with seed + i")

@@ -54,12 +54,15 @@ import affordvla_sim
 from affordvla_sim import __version__ as sim_version
 from affordvla_sim import worker
 from affordvla_sim.tasks import TASKS, make_spec, spec_to_dict, task_names
+from affordvla_sim.tasks.libero import RECORDABLE_SUITES, SUITES
 
 #: Bump when the conversion (layout, columns, metadata) changes: datasets with another version regenerate.
 FORMAT_VERSION = 1
 RECORD_META = "meta/affordvla_record.json"
 MASK_DIR = "sim_masks"
 MASK_COLUMN = "affordance_mask"
+#: tasks whose workers run in another sim venv than .venv-sim (affordvla.simulation.workers.SIM_VENVS)
+TASK_VENVS = {"libero": "libero"}
 
 STATE_NAMES = ["eef_x", "eef_y", "eef_z", "eef_axis_angle_x", "eef_axis_angle_y", "eef_axis_angle_z",
                "gripper_qpos_left", "gripper_qpos_right"]
@@ -94,9 +97,12 @@ class ResolvedRecord:
     out: Path
     spec: dict[str, Any]  # the task's full spec, JSON-safe
     fps: int
-    views: list[str]
+    views: list[str]  # the task's cameras (arrays ``image.<camera>`` in the workers' files)
     fingerprint: str
     identity: dict[str, Any]  # what the fingerprint hashes
+    episodes: list[dict[str, Any]] = dataclasses.field(default_factory=list)  # the workers' episode list
+    #: camera -> (policy view of its mask column ``affordance_mask.<view>``, dataset key ``observation.images.<key>``)
+    layout: dict[str, tuple[str, str]] = dataclasses.field(default_factory=dict)
 
 
 def _sim_code_digest() -> str:
@@ -154,7 +160,10 @@ def resolve(cfg: RecordConfig) -> ResolvedRecord:
     views = list(spec.get("cameras", []))
     if not views:
         raise ConfigError("the spec has no cameras; set spec.cameras=[primary,wrist]")
-    out = Path(cfg.out).expanduser() if cfg.out else project_root() / "data" / cfg.task
+    task_cls = TASKS[cfg.task][1]
+    layout = {v: tuple(getattr(task_cls, "record_views", {}).get(v, (v, v))) for v in views}
+    episodes, suite_part = _episode_plan(cfg)
+    out = Path(cfg.out).expanduser() if cfg.out else project_root() / "data" / (suite_part or cfg.task)
     out = out.absolute()
     identity = {
         "format_version": FORMAT_VERSION,
@@ -170,8 +179,40 @@ def resolve(cfg: RecordConfig) -> ResolvedRecord:
         "fps": fps,
         "codec": cfg.codec,
     }
+    if suite_part:  # keys that only LIBERO recordings have (pick_cube's fingerprint is unchanged)
+        identity["suite"], identity["tasks"] = cfg.suite, sorted({int(e["task_id"]) for e in episodes})
     digest = hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
-    return ResolvedRecord(cfg=cfg, out=out, spec=spec, fps=fps, views=views, fingerprint=digest, identity=identity)
+    return ResolvedRecord(cfg=cfg, out=out, spec=spec, fps=fps, views=views, fingerprint=digest, identity=identity,
+                          episodes=episodes, layout=layout)
+
+
+def _episode_plan(cfg: RecordConfig) -> tuple[list[dict[str, Any]], str | None]:
+    """The workers' episodes, and the suite for LIBERO (whose default ``out`` is data/<suite>).
+
+    pick_cube: episode i on scene seed ``seed + i``. LIBERO: ``episodes`` per task of ``suite``;
+    episode ``i`` of task ``t`` has id ``t * episodes + i`` and starts from the scene LIBERO's
+    placement samplers draw with ``placement_seed = seed + id`` (the official init states are
+    never used: they stay for evaluation)."""
+    if cfg.task != "libero":
+        for key in ("suite", "tasks"):
+            if getattr(cfg, key) is not None:
+                raise ConfigError(f"{key}= is for task=libero only (task={cfg.task})")
+        return [{"id": i, "seed": cfg.seed + i} for i in range(cfg.episodes)], None
+    if cfg.suite not in RECORDABLE_SUITES:
+        raise ConfigError(f"task=libero needs suite=NAME; the scripted expert records {', '.join(RECORDABLE_SUITES)}"
+                          + (f" (got suite={cfg.suite!r})" if cfg.suite else ""))
+    n = SUITES[cfg.suite]
+    tasks = list(range(n)) if cfg.tasks is None else [int(t) for t in cfg.tasks]
+    bad = [t for t in tasks if not 0 <= t < n]
+    if bad or not tasks or len(set(tasks)) != len(tasks):
+        raise ConfigError(f"tasks={cfg.tasks}: {cfg.suite} has task ids 0..{n - 1}, each at most once")
+    episodes = []
+    for t in tasks:
+        for i in range(cfg.episodes):
+            ep = t * cfg.episodes + i
+            episodes.append({"id": ep, "seed": cfg.seed + ep, "suite": cfg.suite, "task_id": t,
+                             "placement_seed": cfg.seed + ep})
+    return episodes, cfg.suite
 
 
 def _typed_spec(task: str, overrides: Mapping[str, Any]) -> dict[str, Any]:
@@ -236,21 +277,22 @@ def _staging_dir(r: ResolvedRecord) -> Path:
 
 def _run_workers(r: ResolvedRecord, staging: Path, log: Callable[[str], None]) -> tuple[dict[int, dict], list[dict], float]:
     # lazy: simulation.workers imports config.store (Hydra, +0.1 s), over 30% of `record --help` (0.28 s)
-    from affordvla.simulation.workers import EpisodeJob, WorkerPool
+    from affordvla.simulation.workers import EpisodeJob, WorkerPool, sim_python
 
     cfg = r.cfg
     try:
-        pool = WorkerPool(staging, workers=min(cfg.workers, cfg.episodes), episode_timeout_s=cfg.episode_timeout_s)
+        pool = WorkerPool(staging, workers=min(cfg.workers, len(r.episodes)), episode_timeout_s=cfg.episode_timeout_s,
+                          python=sim_python(TASK_VENVS.get(cfg.task, "sim")))
     except FileNotFoundError as exc:  # no sim venv
         raise ConfigError(str(exc)) from None
-    episodes = [{"id": i, "seed": cfg.seed + i} for i in range(cfg.episodes)]
+    episodes = r.episodes
     job = EpisodeJob(mode="record", task=cfg.task, spec=r.spec, episodes=episodes,
                      extra={"expert_noise": cfg.expert_noise, "steps_after_success": cfg.steps_after_success})
     from tqdm.auto import tqdm
 
     done = {"n": 0, "ok": 0}
     t0 = time.perf_counter()
-    with tqdm(total=cfg.episodes, desc=f"record {cfg.task}", unit="ep", disable=not cfg.progress,
+    with tqdm(total=len(r.episodes), desc=f"record {cfg.suite or cfg.task}", unit="ep", disable=not cfg.progress,
               file=sys.stderr, dynamic_ncols=True) as bar:
         def on_episode(res: dict) -> None:
             done["n"] += 1
@@ -267,14 +309,14 @@ def _features(r: ResolvedRecord, first: dict[str, np.ndarray]) -> dict[str, dict
     feats: dict[str, dict] = {}
     for v in r.views:
         h, w = first[f"image.{v}"].shape[1:3]
-        feats[f"observation.images.{v}"] = {"dtype": "video", "shape": [int(h), int(w), 3],
-                                            "names": ["height", "width", "channels"]}
+        feats[f"observation.images.{r.layout[v][1]}"] = {"dtype": "video", "shape": [int(h), int(w), 3],
+                                                         "names": ["height", "width", "channels"]}
     s, a = first["state"].shape[1], first["action"].shape[1]
     feats["observation.state"] = {"dtype": "float32", "shape": [int(s)],
                                   "names": STATE_NAMES if s == len(STATE_NAMES) else None}
     feats["action"] = {"dtype": "float32", "shape": [int(a)], "names": ACTION_NAMES if a == len(ACTION_NAMES) else None}
     for v in r.views:
-        feats[f"{MASK_COLUMN}.{v}"] = {"dtype": "string", "shape": [1], "names": None}
+        feats[f"{MASK_COLUMN}.{r.layout[v][0]}"] = {"dtype": "string", "shape": [1], "names": None}
     return feats
 
 
@@ -305,7 +347,7 @@ def _write_dataset(r: ResolvedRecord, staging: Path, kept: list[dict], dest: Pat
     first = _load_npz(staging, kept[0], r.views)
     writer = LeRobotWriter(dest, fps=r.fps, features=_features(r, first), robot_type="panda",
                            video_codec=r.cfg.codec)
-    empty = {v: 0 for v in r.views}
+    empty = {r.layout[v][0]: 0 for v in r.views}
     frames = 0
     from tqdm.auto import tqdm
 
@@ -318,14 +360,15 @@ def _write_dataset(r: ResolvedRecord, staging: Path, kept: list[dict], dest: Pat
                 frame: dict[str, Any] = {"observation.state": arrays["state"][t].astype(np.float32),
                                          "action": arrays["action"][t].astype(np.float32), "task": task}
                 for v in r.views:
-                    rel = mask_relpath(v, ep_index, t)
+                    view, key = r.layout[v]
+                    rel = mask_relpath(view, ep_index, t)
                     mask = arrays[f"mask.{v}"][t]
                     path = dest / MASK_DIR / rel
                     path.parent.mkdir(parents=True, exist_ok=True)
                     path.write_bytes(encode_mask_png(mask))  # the whole folder is renamed into place at the end
-                    empty[v] += int(not mask.any())
-                    frame[f"observation.images.{v}"] = arrays[f"image.{v}"][t]
-                    frame[f"{MASK_COLUMN}.{v}"] = rel
+                    empty[view] += int(not mask.any())
+                    frame[f"observation.images.{key}"] = arrays[f"image.{v}"][t]
+                    frame[f"{MASK_COLUMN}.{view}"] = rel
                 writer.add_frame(frame)
                 frames += 1
             writer.save_episode()
@@ -337,12 +380,12 @@ def _write_dataset(r: ResolvedRecord, staging: Path, kept: list[dict], dest: Pat
         raise
     marker = json.dumps({"segmenter": "sim_gt", "segmenter_config": {"mask_dir": MASK_DIR}}, indent=2, sort_keys=True) + "\n"
     for v in r.views:
-        atomic_write_text(dest / MASK_DIR / v / ".segmenter.json", marker)
+        atomic_write_text(dest / MASK_DIR / r.layout[v][0] / ".segmenter.json", marker)
     affordance = {
         "mask_root": MASK_DIR,
         "segmenter": "sim_gt",
         "segmenter_config": {"mask_dir": MASK_DIR},
-        "views": {v: f"observation.images.{v}" for v in r.views},
+        "views": {r.layout[v][0]: f"observation.images.{r.layout[v][1]}" for v in r.views},
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "frames": frames,
         "empty_masks": empty,
@@ -373,13 +416,15 @@ def record(cfg: RecordConfig | ResolvedRecord, *, log: Callable[[str], None] | N
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = _staging_dir(r)
     resumed = len(list((staging / "episodes").glob("*.json"))) if staging.is_dir() else 0
-    log(f"[affordvla] recording {cfg.episodes} {cfg.task} expert episodes (seeds {cfg.seed}..{cfg.seed + cfg.episodes - 1}, "
+    n_req = len(r.episodes)
+    log(f"[affordvla] recording {n_req} {cfg.task}{' ' + cfg.suite if cfg.suite else ''} expert episodes "
+        f"(seeds {cfg.seed}..{cfg.seed + max(int(e['id']) for e in r.episodes)}, "
         f"{cfg.workers} worker{'s' * (cfg.workers > 1)}) -> {out}"
         + (f"; resuming: {resumed} episodes already in {staging}" if resumed else ""))
     t_start = time.perf_counter()
     results, failures, worker_wall = _run_workers(r, staging, log)
     finished = [results[i] for i in sorted(results)]
-    lost = sorted(set(range(cfg.episodes)) - set(results))
+    lost = sorted({int(e["id"]) for e in r.episodes} - set(results))
     ok = [res for res in finished if res.get("success")]
     failed = [res for res in finished if not res.get("success")]
     kept = finished if cfg.keep_failed else ok
@@ -390,6 +435,9 @@ def record(cfg: RecordConfig | ResolvedRecord, *, log: Callable[[str], None] | N
            + ("kept (keep_failed=true)" if cfg.keep_failed else "dropped") + f" (ids {[int(f['id']) for f in failed][:20]})"
            if failed else "no failed episodes")
         + (f"; {len(lost)} episodes LOST to worker crashes (ids {lost[:20]})" if lost else ""))
+    per_task = _per_task(finished)
+    for line in _per_task_lines(per_task):
+        log(line)
     if finished and len(ok) / len(finished) < 0.9:
         log(f"[affordvla] WARNING: the expert succeeded in under 90% of the episodes (expert_noise={cfg.expert_noise})")
     if not kept:
@@ -417,13 +465,13 @@ def record(cfg: RecordConfig | ResolvedRecord, *, log: Callable[[str], None] | N
             "spec": r.spec,
             "instruction_examples": sorted({str(x["instruction"]) for x in kept})[:10],
             "seed": cfg.seed,
-            "seeds": [cfg.seed + i for i in range(cfg.episodes)],
+            "seeds": [int(e["seed"]) for e in r.episodes],
             "expert_noise": cfg.expert_noise,
             "steps_after_success": cfg.steps_after_success,
             "keep_failed": cfg.keep_failed,
             "fps": r.fps,
             "codec": cfg.codec,
-            "episodes_requested": cfg.episodes,
+            "episodes_requested": n_req,
             "episodes_finished": n,
             "episodes_kept": len(kept),
             "episodes_failed": len(failed),
@@ -442,18 +490,68 @@ def record(cfg: RecordConfig | ResolvedRecord, *, log: Callable[[str], None] | N
             "episodes_per_min": 60.0 * n / worker_wall if worker_wall > 0 else None,
             "resumed_episodes": resumed,
             "worker_failures": failures,
+            "per_task": per_task,
             "episodes": [{"episode_index": i, "sim_id": int(x["id"]), "seed": int(x["seed"]),
                           "success": bool(x.get("success")), "steps": int(x["steps"]),
-                          "instruction": str(x["instruction"])} for i, x in enumerate(kept)],
+                          "instruction": str(x["instruction"]),
+                          **{k: x[k] for k in ("suite", "task_id", "placement_seed") if k in x}}
+                         for i, x in enumerate(kept)],
             "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         }
         atomic_write_text(dest / RECORD_META, json.dumps(meta, indent=1) + "\n")
+        _write_init_states(staging, kept, dest)
         os.sync()  # the mask PNGs were written without per-file fsync: flush them before the rename
     shutil.rmtree(staging, ignore_errors=True)
     log(f"[affordvla] wrote LeRobot v3.0 dataset {out}: {len(kept)} episodes, {frames} frames; "
         f"{steps} sim steps in {worker_wall:.1f} s ({steps / max(worker_wall, 1e-9):.1f} steps/s, "
         f"{60.0 * n / max(worker_wall, 1e-9):.1f} episodes/min), conversion {convert_s:.1f} s")
     return out
+
+
+def _per_task(finished: list[dict]) -> dict[str, dict]:
+    """Per task (LIBERO: ``<suite>/<task_id>``; others: the task), the expert's success and why it failed."""
+    out: dict[str, dict] = {}
+    for res in finished:
+        key = f"{res['suite']}/{res['task_id']}" if "task_id" in res else str(res.get("task", "task"))
+        row = out.setdefault(key, {"instruction": str(res.get("instruction", "")), "episodes": 0, "successes": 0,
+                                   "failures": {}})
+        row["episodes"] += 1
+        if res.get("success"):
+            row["successes"] += 1
+        else:
+            why = f"stopped in phase {res['expert_phase']}" if res.get("expert_phase") else "failed"
+            if res.get("expert_notes"):
+                why += " (" + "; ".join(res["expert_notes"]) + ")"
+            row["failures"][why] = row["failures"].get(why, 0) + 1
+    for row in out.values():
+        row["rate"] = row["successes"] / row["episodes"]
+        row["wilson95"] = list(wilson_interval(row["successes"], row["episodes"]))
+    return out
+
+
+def _per_task_lines(per_task: dict[str, dict]) -> list[str]:
+    if len(per_task) < 2:
+        return []
+    lines = []
+    for key, row in per_task.items():
+        why = "; ".join(f"{n}x {w}" for w, n in row["failures"].items())
+        lines.append(f"[affordvla]   {key}: {_fmt_rate(row['successes'], row['episodes'])}  {row['instruction']}"
+                     + (f"  failures: {why}" if why else ""))
+    return lines
+
+
+def _write_init_states(staging: Path, kept: list[dict], dest: Path) -> None:
+    """``meta/init_states.npz``: per kept episode, the MuJoCo state it started from (LIBERO's init-state layout)."""
+    states, ids = [], []
+    for i, res in enumerate(kept):
+        with np.load(staging / "episodes" / res.get("arrays", f"{int(res['id']):06d}.npz"), allow_pickle=False) as z:
+            if "init_state" not in z.files:
+                return
+            states.append(z["init_state"])
+            ids.append(i)
+    path = dest / "meta" / "init_states.npz"
+    with open(path, "wb") as fh:  # inside the dataset's scratch folder, renamed into place with it
+        np.savez_compressed(fh, episode_index=np.asarray(ids), init_state=np.stack(states))
 
 
 def describe_mismatch(old: Mapping[str, Any], r: ResolvedRecord) -> str:

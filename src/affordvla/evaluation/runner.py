@@ -179,6 +179,33 @@ def check_eval_config(cfg, policy_cfg=None) -> None:
         if ah.action_dim != task_cls.action_dim or ah.state_dim != task_cls.state_dim:
             raise ConfigError(f"the policy has state_dim={ah.state_dim}, action_dim={ah.action_dim}; task "
                                   f"{cfg.task!r} has {task_cls.state_dim} and {task_cls.action_dim}")
+        check_render_matches_recording(cfg, spec, policy_cfg)
+
+
+#: spec keys that change what the frames look like: an evaluation must render as the training data was recorded
+RENDER_KEYS = ("renderer", "camera_size")
+
+
+def check_render_matches_recording(cfg, spec, policy_cfg) -> None:
+    """A policy trained on frames this project recorded (the checkpoint's ``record`` section, same sim
+    task) is evaluated on frames rendered the same way: ``spec.renderer`` / ``spec.camera_size`` that
+    differ from the recording's fail naming the values to pass. Raises ConfigError."""
+    rec = policy_cfg.get("record")
+    if not rec or not rec.get("enabled") or rec.get("task") != cfg.task:
+        return
+    recorded = rec.get("spec") or {}
+    recorded = OmegaConf.to_container(recorded) if OmegaConf.is_config(recorded) else dict(recorded)
+    # lazy: affordvla_sim's task registry (+20 ms), see check_eval_config
+    from affordvla_sim.tasks import make_spec
+
+    want = make_spec(cfg.task, dict(recorded))
+    diff = {k: (getattr(want, k), getattr(spec, k)) for k in RENDER_KEYS
+            if hasattr(want, k) and getattr(want, k) != getattr(spec, k)}
+    if diff:
+        fix = " ".join(f"spec.{k}={a}" for k, (a, _) in diff.items())
+        got = ", ".join(f"spec.{k}={b}" for k, (_, b) in diff.items())
+        raise ConfigError(f"the checkpoint's policy was trained on {cfg.task} frames recorded with {fix}; this "
+                          f"evaluation renders {got}: pass {fix}")
 
 
 def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
@@ -290,6 +317,7 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
     total_s = time.perf_counter() - t_start
     report = {
         "checkpoint": str(ckpt_path.resolve()), "global_step": step, "sim": cfg.sim, "task": cfg.task,
+        "trials": int(cfg.trials),  # as asked: episodes in all, or per task for suite sims
         **summary,
         "worker_failures": [f.to_dict() for f in pool.failures],
         **bench.entries(summary, episodes, results),

@@ -6,11 +6,13 @@ from __future__ import annotations
 
 import csv
 import math
+import textwrap
 from pathlib import Path
 
 import numpy as np
 
 from affordvla.utils.io import atomic_path
+from affordvla.utils.stats import wilson_interval
 
 
 # ---- outputs ---------------------------------------------------------------------------------
@@ -193,4 +195,54 @@ def mp4_to_gif(mp4: Path, gif: Path, max_frames: int = 80, fps: int = 10) -> boo
     imgs = [Image.fromarray(f) for f in frames[::step]]
     with atomic_path(gif, fsync=False, suffix=".gif") as tmp:  # PIL picks the format from the extension
         imgs[0].save(tmp, save_all=True, append_images=imgs[1:], duration=int(1000 * step / fps), loop=0)
+    return True
+
+
+def ablation_figure(table, results, path: Path, sim: str | None = None, setting: str = "") -> bool:
+    """One bar per row of an ablation table: our success pooled over seeds with its 95% Wilson
+    interval (error bar), and the paper's LIBERO number as a marker. ``table``: an
+    :class:`affordvla.reporting.tables.AblationTable`; ``results``: row key or experiment -> the
+    seeds' :class:`affordvla.reporting.tables.SeedResult`. Rows not evaluated get no bar (their label says so). Returns
+    whether a figure was written (False: no row has a sim result)."""
+    # lazy: matplotlib costs +0.4 s (see plot_losses); reporting.tables is this module's importer's neighbour
+    import matplotlib
+    from affordvla.reporting.tables import summarise_row
+
+    matplotlib.use("Agg")
+    # lazy: as above, and only after the Agg backend is chosen
+    import matplotlib.pyplot as plt
+
+    by_row = {table.row(name).key: summarise_row(list(seeds)) for name, seeds in (results or {}).items()}
+    labels, ours, lo, hi, paper = [], [], [], [], []
+    for r in table.rows:
+        s = by_row.get(r.key)
+        t = s.tally if s is not None else None
+        paper.append(r.libero)
+        if t is None or not t.episodes:
+            labels.append(textwrap.fill(r.label, 22) + "\n(not evaluated)")
+            ours.append(np.nan), lo.append(0.0), hi.append(0.0)
+            continue
+        rate = 100.0 * t.successes / t.episodes
+        a, b = wilson_interval(t.successes, t.episodes)
+        labels.append(textwrap.fill(r.label, 22)
+                      + f"\n{t.successes}/{t.episodes}, {len(s.evaluated)} seed{'s' * (len(s.evaluated) != 1)}")
+        ours.append(rate), lo.append(rate - 100 * a), hi.append(100 * b - rate)
+    if all(np.isnan(v) for v in ours):
+        return False
+    fig, ax = plt.subplots(figsize=(1.9 * len(labels) + 1.5, 4.2))
+    x = np.arange(len(labels))
+    ax.bar(x, np.nan_to_num(ours), yerr=[lo, hi], capsize=5, color="#4c72b0", alpha=0.85,
+           label=f"ours: {sim or 'sim'} success, pooled over seeds (95% Wilson CI)")
+    ax.scatter(x, paper, marker="D", color="#dd8452", zorder=3, label="paper: LIBERO average")
+    ax.set_xticks(x, labels, fontsize=7)
+    ax.set_ylim(0, 118)
+    ax.set_yticks(range(0, 101, 20))
+    ax.set_ylabel("success rate (%)")
+    ax.set_title(f"{table.title}" + (f" ({setting})" if setting else ""), fontsize=9)
+    ax.legend(fontsize=7, loc="upper left", ncol=2, frameon=False)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    with atomic_path(path, fsync=False, suffix=path.suffix) as tmp:
+        fig.savefig(tmp, dpi=130)
+    plt.close(fig)
     return True

@@ -4,14 +4,15 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from .libero import LiberoExpert, LiberoSpec, LiberoTask
+from .libero import LiberoSpec, LiberoTask
+from .libero_expert import LiberoPickPlaceExpert
 from .libero_plus import LiberoPlusExpert, LiberoPlusSpec, LiberoPlusTask
 from .maniskill import ManiSkillExpert, ManiSkillSpec, ManiSkillTask, SimplerBridgeSpec, SimplerBridgeTask
 from .pick_cube import PickCubeExpert, PickCubeSpec, PickCubeTask
 
 TASKS: dict[str, tuple[type, type, type]] = {
     "pick_cube": (PickCubeSpec, PickCubeTask, PickCubeExpert),
-    "libero": (LiberoSpec, LiberoTask, LiberoExpert),  # needs the LIBERO venv (tools/setup_libero_venv.sh)
+    "libero": (LiberoSpec, LiberoTask, LiberoPickPlaceExpert),  # the LIBERO venv (tools/setup_libero_venv.sh)
     "libero_plus": (LiberoPlusSpec, LiberoPlusTask, LiberoPlusExpert),  # LIBERO-Plus, in the LIBERO venv too
     # ManiSkill3 (tools/setup_maniskill_venv.sh): the SimplerEnv WidowX/Bridge tasks (hub assets) and an asset-free one
     "simpler_bridge": (SimplerBridgeSpec, SimplerBridgeTask, ManiSkillExpert),

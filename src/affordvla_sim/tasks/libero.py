@@ -48,6 +48,12 @@ SUITES: dict[str, int] = {
 STANDARD_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 INIT_STATES_PER_TASK = 50
 CAMERAS = ("agentview", "robot0_eye_in_hand")
+RENDERERS = ("libero", "fast")
+#: the suites the scripted expert (affordvla_sim.tasks.libero_expert) records: one (On a b) / (In a b) goal each
+RECORDABLE_SUITES = ("libero_spatial", "libero_object")
+#: recorded datasets: camera -> (policy view: mask column ``affordance_mask.<view>``, dataset camera key
+#: ``observation.images.<key>``), the LeRobot LIBERO layout (shared/SPEC.md)
+RECORD_VIEWS = {"agentview": ("primary", "image"), "robot0_eye_in_hand": ("wrist", "wrist_image")}
 
 
 @dataclasses.dataclass
@@ -59,11 +65,20 @@ class LiberoSpec:
     control_freq: int = 20      # LIBERO's default
     env_seed: int = 0           # env.seed() once per built env, as the reference evaluation does
     render_every_step: bool = False  # true: no sensor gating (LIBERO's own cost; for checking)
+    # "libero": LIBERO's camera sensors (MSAA, reflections: the look of the LeRobot LIBERO datasets);
+    # "fast": camera observables off and our own MuJoCo renderer without MSAA or reflections, the
+    # visual meshes only (~4x cheaper a frame on Mesa's CPU rasteriser). Recording and evaluation
+    # of one policy must use the same one (the CPU-scale experiments set "fast" on both sides).
+    renderer: str = "libero"
+    wait_steps: int = 10     # recording: no-op steps before the first recorded frame (the protocol's)
+    record_horizon: int = 300  # recording: steps before an expert episode counts as failed
 
     def __post_init__(self) -> None:
         bad = [c for c in self.cameras if c not in CAMERAS]
         if bad:
             raise ValueError(f"libero: unknown cameras {bad}; known: {list(CAMERAS)}")
+        if self.renderer not in RENDERERS:
+            raise ValueError(f"libero: renderer={self.renderer!r}; options: {', '.join(RENDERERS)}")
         if self.camera_size < 16:
             raise ValueError(f"libero: camera_size={self.camera_size} is too small")
 
@@ -123,6 +138,8 @@ class LiberoTask:
     name = "libero"
     action_dim = 7
     state_dim = 8
+    record_views = RECORD_VIEWS
+    record_rotate_180 = True  # the LeRobot LIBERO datasets hold the frames turned 180 degrees
 
     def __init__(self, spec: LiberoSpec | None = None, render_size: int | None = None):
         self.spec = spec or LiberoSpec()
@@ -143,6 +160,11 @@ class LiberoTask:
         self._observe_next = False
         self._fresh = False
         self.timing: dict[str, float] = {}
+        self._renderer = None
+        self._renderer_model = None
+        self._scene_option = None
+        self.placement_seed: int | None = None
+        self.init_state: int | None = None
 
     @staticmethod
     def _import_benchmark():
@@ -170,18 +192,24 @@ class LiberoTask:
         self.close_env()
         t0 = time.perf_counter()
         task = bench.get_task(task_id)
+        extra = {"use_camera_obs": False} if self._fast else {}
         self.env = self._env_cls(bddl_file_name=bench.get_task_bddl_file_path(task_id),
                                  camera_names=list(CAMERAS), camera_heights=self.spec.camera_size,
-                                 camera_widths=self.spec.camera_size, control_freq=self.spec.control_freq)
+                                 camera_widths=self.spec.camera_size, control_freq=self.spec.control_freq,
+                                 **extra)
         self.env.seed(self.spec.env_seed)
         self.key, self.suite, self.task_id, self.task_name = (suite, task_id), suite, task_id, task.name
         self.instruction = str(task.language)
         self.timing["env_build_s"] = time.perf_counter() - t0
 
+    @property
+    def _fast(self) -> bool:
+        return getattr(self.spec, "renderer", "libero") == "fast"
+
     def _gate_sensors(self) -> None:
         """(Re)wrap the camera sensors: a hard reset installs fresh ones."""
         self._gates = {}
-        if self.spec.render_every_step:
+        if self.spec.render_every_step or self._fast:
             return
         env = self.env.env
         for cam in CAMERAS:
@@ -198,31 +226,46 @@ class LiberoTask:
             g.open = open_
 
     def reset(self, seed: int, suite: str | None = None, task_id: int | None = None,
-              init_state: int | None = None) -> dict[str, Any]:
+              init_state: int | None = None, placement_seed: int | None = None) -> dict[str, Any]:
+        """An episode of ``suite``'s task ``task_id``: from its fixed init state ``init_state``
+        (default: ``seed``), as the benchmark evaluates; or, with ``placement_seed``, from a scene
+        LIBERO's own placement samplers draw (its BDDL regions) with numpy's global generator
+        seeded by it, as the recorder starts its demonstrations (disjoint from the fixed ones)."""
         if suite is None or task_id is None:
             raise ValueError("a LIBERO episode needs suite and task_id (and init_state; default: seed)")
         task_id = int(task_id)
-        init_state = int(seed if init_state is None else init_state)
-        states = self.init_states(suite, task_id)
-        if not 0 <= init_state < len(states):
-            raise ValueError(f"{suite} task {task_id} has init states 0..{len(states) - 1}, got {init_state}")
         self.timing = {}
+        self.placement_seed = None if placement_seed is None else int(placement_seed)
+        if self.placement_seed is None:
+            init_state = int(seed if init_state is None else init_state)
+            states = self.init_states(suite, task_id)
+            if not 0 <= init_state < len(states):
+                raise ValueError(f"{suite} task {task_id} has init states 0..{len(states) - 1}, got {init_state}")
         if self.key != (suite, task_id):
             self._build(suite, task_id)
         t0 = time.perf_counter()
         self._set_gates(True)
-        self.env.reset()
-        self._gate_sensors()
-        self._set_gates(True)
-        self._obs = self.env.set_init_state(states[init_state])  # forces every observable: real frames
+        if self.placement_seed is not None:
+            np.random.seed(self.placement_seed % 2**32)  # robosuite's placement samplers draw from it
+            self._obs = self.env.reset()
+            self.init_state = None
+        else:
+            self.env.reset()
+            self._gate_sensors()
+            self._set_gates(True)
+            self._obs = self.env.set_init_state(states[init_state])  # forces every observable: real frames
+            self.init_state = init_state
         self._set_gates(False)
-        self._fresh = True
+        self._fresh = not self._fast
         self._observe_next = False
         self._done = bool(self.env.check_success())
-        self.init_state = init_state
         self.steps = 0
         self.timing["env_reset_s"] = time.perf_counter() - t0
         return self._obs
+
+    def sim_state(self) -> np.ndarray:
+        """The flattened MuJoCo state (time, qpos, qvel), the layout of LIBERO's init states."""
+        return np.asarray(self.env.sim.get_state().flatten())
 
     def observe_next_step(self) -> None:
         """The policy will see the observation after the next step: render it (real sensors)."""
@@ -232,7 +275,7 @@ class LiberoTask:
         action = np.asarray(action, dtype=np.float64).reshape(-1)
         if action.shape != (self.action_dim,):
             raise ValueError(f"libero: action must have {self.action_dim} values, got {action.shape}")
-        observe = self._observe_next or not self._gates
+        observe = (self._observe_next or not self._gates) and not self._fast
         self._set_gates(observe)
         try:
             self._obs, _, done, _ = self.env.step(action)
@@ -260,11 +303,56 @@ class LiberoTask:
         for v in views or self.spec.cameras:
             if v not in CAMERAS:
                 raise ValueError(f"libero: unknown camera {v!r}; known: {list(CAMERAS)}")
-            if self._fresh:
+            if self._fast:
+                out[v] = self._render_fast(v, segmentation=False)
+            elif self._fresh:
                 out[v] = np.array(self._obs[f"{v}_image"], dtype=np.uint8)
             else:
                 out[v] = np.array(self.env.sim.render(camera_name=v, width=self.size, height=self.size),
                                   dtype=np.uint8)
+        return out
+
+    def _get_renderer(self):
+        import mujoco
+
+        model = self.env.sim.model._model
+        if self._renderer is None or self._renderer_model is not model:  # a hard reset builds a new model
+            if self._renderer is not None:
+                self._renderer.close()
+            model.vis.quality.offsamples = 0
+            self._renderer = mujoco.Renderer(model, self.size, self.size)
+            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+            self._renderer_model = model
+            self._scene_option = mujoco.MjvOption()
+            self._scene_option.geomgroup[0] = 0  # collision geoms hidden: the visual meshes only
+        return self._renderer
+
+    def _render_fast(self, camera: str, segmentation: bool) -> np.ndarray:
+        """One frame from our renderer, bottom row first like LIBERO's sensors (or the segmentation)."""
+        r = self._get_renderer()
+        r.update_scene(self.env.sim.data._data, camera=camera, scene_option=self._scene_option)
+        if segmentation:
+            r.enable_segmentation_rendering()
+            try:
+                return r.render()[::-1].copy()
+            finally:
+                r.disable_segmentation_rendering()
+        return r.render()[::-1].copy()
+
+    def target_masks(self, views: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        """Per camera, a bool HxW mask (bottom row first, like the frames) of the pixels of the
+        object the task's goal moves (for LIBERO-Spatial: the bowl the instruction names),
+        from MuJoCo's segmentation render of that object's geoms."""
+        import mujoco
+
+        from .libero_expert import goal_objects, subtree_geoms
+
+        _, obj, _ = goal_objects(self.env.env)
+        geoms = subtree_geoms(self.env.sim.model._model, self.env.env.obj_body_id[obj])
+        out = {}
+        for v in views or self.spec.cameras:
+            seg = self._render_fast(v, segmentation=True)  # [..., 0] object id, [..., 1] object type
+            out[v] = (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)) & np.isin(seg[..., 0], geoms)
         return out
 
     def success(self) -> bool:
@@ -282,9 +370,13 @@ class LiberoTask:
     def episode_info(self) -> dict[str, Any]:
         """Added to each episode's result by the worker."""
         return {"suite": self.suite, "task_id": self.task_id, "task_name": self.task_name,
-                "init_state": self.init_state, **{k: round(v, 3) for k, v in self.timing.items()}}
+                "init_state": self.init_state,
+                **({"placement_seed": self.placement_seed} if self.placement_seed is not None else {}), **{k: round(v, 3) for k, v in self.timing.items()}}
 
     def close_env(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
         if self.env is not None:
             self._set_gates(True)
             try:
@@ -294,12 +386,3 @@ class LiberoTask:
 
     def close(self) -> None:
         self.close_env()
-
-
-class LiberoExpert:
-    """LIBERO has no scripted expert here: its demonstrations are the datasets."""
-
-    scripted = False  # not recordable (affordvla_sim.tasks.task_names(recordable=True))
-
-    def __init__(self, task, **_):
-        raise ValueError("task 'libero' has no scripted expert (record mode); use the LIBERO datasets")
