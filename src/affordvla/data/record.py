@@ -320,8 +320,13 @@ def _features(r: ResolvedRecord, first: dict[str, np.ndarray]) -> dict[str, dict
     return feats
 
 
+def _npz_path(staging: Path, res: dict) -> Path:
+    """The worker's arrays file of one finished episode."""
+    return staging / "episodes" / res.get("arrays", f"{int(res['id']):06d}.npz")
+
+
 def _load_npz(staging: Path, res: dict, views: list[str]) -> dict[str, np.ndarray]:
-    path = staging / "episodes" / res.get("arrays", f"{int(res['id']):06d}.npz")
+    path = _npz_path(staging, res)
     with np.load(path, allow_pickle=False) as z:
         arrays = {k: z[k] for k in z.files}
     need = [f"image.{v}" for v in views] + [f"mask.{v}" for v in views] + ["state", "action"]
@@ -544,7 +549,7 @@ def _write_init_states(staging: Path, kept: list[dict], dest: Path) -> None:
     """``meta/init_states.npz``: per kept episode, the MuJoCo state it started from (LIBERO's init-state layout)."""
     states, ids = [], []
     for i, res in enumerate(kept):
-        with np.load(staging / "episodes" / res.get("arrays", f"{int(res['id']):06d}.npz"), allow_pickle=False) as z:
+        with np.load(_npz_path(staging, res), allow_pickle=False) as z:
             if "init_state" not in z.files:
                 return
             states.append(z["init_state"])
