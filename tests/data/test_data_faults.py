@@ -277,3 +277,44 @@ def test_validate_cli_deep_mode_exits_2_naming_the_frame(flipped):
     args = [sys.executable, "-m", "affordvla.validate", *lerobot_overrides(root), "data.deep_check=true"]
     r = subprocess.run(args, capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "cannot decode the frame" in r.stderr and "Traceback" not in r.stderr
+
+
+# ---- the declared rate against the timestamps ----------------------------------------------------
+def _declare_fps(root: Path, fps: int) -> int:
+    info_path = root / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    recorded = info["fps"]
+    info["fps"] = fps
+    for ft in info["features"].values():
+        if "video.fps" in (ft.get("info") or {}):
+            ft["info"]["video.fps"] = fps
+    info_path.write_text(json.dumps(info))
+    return recorded
+
+
+def test_fps_disagreeing_with_the_timestamps_is_named(compose, damaged):
+    """10 Hz data declared as 30 (the timestamps step by 0.1 s): LeRobot's loader refuses it, and so
+    does ours, naming the episode, the step it found and the rate info.json claims."""
+    recorded = _declare_fps(damaged, 30)
+    assert recorded == 10
+    _expect(compose, damaged, "episode 0", "step by 0.100000 s", "= 10 Hz", "fps=30", "info.json",
+            "set fps in meta/info.json to the rate the data was recorded at")
+
+
+def test_one_dropped_frame_is_named_with_its_frame_index(compose, damaged):
+    f = _data_file(damaged)
+    ts = pq.read_table(f).column("timestamp").to_pylist()
+    ts[LENGTHS[0] + 3:LENGTHS[0] + LENGTHS[1]] = [t + 0.1 for t in ts[LENGTHS[0] + 3:LENGTHS[0] + LENGTHS[1]]]
+    _rewrite_parquet(f, "timestamp", lambda c: pa.array(ts, pa.float32()))
+    _expect(compose, damaged, "episode 1", "step by 0.200000 s at frame_index 3", "1 of 6 steps off")
+
+
+def test_fps_mismatch_stops_validate_and_fit_before_training(damaged, tmp_path):
+    _declare_fps(damaged, 30)
+    for cmd in ("affordvla.validate", "affordvla.fit"):
+        args = [sys.executable, "-m", cmd, "scale=smoke", *lerobot_overrides(damaged), f"run_dir={tmp_path / 'run'}",
+                "trainer.max_steps=2", "trainer.enable_progress_bar=false"]
+        r = subprocess.run(args, capture_output=True, text=True, timeout=300)
+        assert r.returncode == 2, (cmd, r.stdout[-1500:], r.stderr[-3000:])
+        assert "fps=30" in r.stderr and "Traceback" not in r.stderr, (cmd, r.stderr[-3000:])
+    assert not (tmp_path / "run" / "checkpoints").exists()

@@ -220,6 +220,7 @@ class LeRobotReader:
             self._load_v30()
         else:
             self._load_v21()
+        self._check_timestamps()
 
         stats_path = self.root / STATS_PATH
         if stats_path.is_file():
@@ -444,6 +445,35 @@ class LeRobotReader:
                 for ep in self.episodes
             ]
         self._check_videos()
+
+    def _check_timestamps(self) -> None:
+        """Within each episode consecutive timestamps step by 1/fps (``tolerance_s``), as LeRobot's
+        loader requires: data recorded at another rate than meta/info.json's fps would be trained
+        with the wrong action horizon and played back at the wrong speed."""
+        if not self.fps > 0:
+            raise DatasetFormatError(f"{self.root / INFO_PATH} says fps={self.info['fps']!r}", path=self.root / INFO_PATH,
+                                     fix="set fps in meta/info.json to the rate the data was recorded at")
+        ts = self._cols["timestamp"].astype(np.float64)
+        period = 1.0 / self.fps
+        for ep in self.episodes:
+            if ep.length < 2:
+                continue
+            steps = np.diff(ts[ep.start : ep.start + ep.length])
+            bad = np.flatnonzero(np.abs(steps - period) > self.tolerance_s)
+            if not len(bad):
+                continue
+            first = int(bad[0])
+            median = float(np.median(steps))
+            rate = f"{1.0 / median:.4g} Hz" if median > 0 else "not increasing"
+            frame = int(self._cols["frame_index"][ep.start + first + 1])
+            raise DatasetFormatError(
+                f"episode {ep.index}: its timestamps step by {steps[first]:.6f} s at frame_index {frame} "
+                f"({len(bad)} of {len(steps)} steps off; median step {median:.6f} s = {rate}), but "
+                f"{self.root / INFO_PATH} says fps={self.info['fps']} (a step of {period:.6f} s, tolerance "
+                f"{self.tolerance_s:g} s)", path=self.root / INFO_PATH,
+                fix="set fps in meta/info.json to the rate the data was recorded at, or rewrite the timestamps "
+                "as frame_index / fps (LeRobot's loader refuses this dataset too)",
+            )
 
     def _check_videos(self) -> None:
         for key, spans in self._video_spans.items():
