@@ -17,6 +17,7 @@ defaults:
   - trainer: cpu
   - logger: csv
   - callbacks: default
+  - resume: never
   - scale: smoke
   - experiment: null
 

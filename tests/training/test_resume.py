@@ -198,13 +198,21 @@ def test_resume_auto_continues_the_newest_run_of_the_name(compose, tmp_path):
 
 
 @pytest.mark.parametrize("overrides, needle", [
-    (("resume=sometimes",), "resume='sometimes' is not a valid choice"),
+    (("resume.mode=sometimes",), "resume.mode='sometimes' is not a valid choice"),
+    (("trainer.skip_nonfinite_steps=-1",), "must be >= 0"),
     (("resume=auto", "ckpt_path=/x.ckpt"), "set only one"),
     (("ckpt_path=/nonexistent/last.ckpt",), "does not exist"),
 ])
 def test_bad_resume_settings_fail_clearly(compose, overrides, needle):
     with pytest.raises(ConfigError, match=needle):
         check_fit_config(compose(*overrides))
+
+
+def test_an_unknown_resume_mode_lists_the_valid_ones():
+    from affordvla.training.command import compose_checked
+
+    with pytest.raises(ConfigError, match=r"Could not find 'resume/sometimes'.*auto.*never"):
+        compose_checked(["resume=sometimes"])
 
 
 def test_cli_resume_auto_continues_an_earlier_run(tmp_path):

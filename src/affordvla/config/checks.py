@@ -55,8 +55,11 @@ def check_run(cfg: Any) -> None:
     choice("backbone.dtype", cfg.backbone.dtype, BACKBONE_DTYPES)
     choice("backbone.attn_implementation", cfg.backbone.attn_implementation, ATTN_IMPLEMENTATIONS)
     choice("logger.name", cfg.logger.name, LOGGERS)
-    choice("resume", cfg.resume, RESUME_MODES)
-    if cfg.resume == "auto" and cfg.ckpt_path:
+    choice("resume.mode", cfg.resume.mode, RESUME_MODES)
+    if cfg.trainer.skip_nonfinite_steps < 0:
+        raise ConfigError(f"trainer.skip_nonfinite_steps={cfg.trainer.skip_nonfinite_steps} must be >= 0 (0: stop at the first "
+                          "non-finite loss or gradient)")
+    if cfg.resume.mode == "auto" and cfg.ckpt_path:
         raise ConfigError(f"resume=auto and ckpt_path={cfg.ckpt_path!r} both say where to resume from; set only one")
     if cfg.ckpt_path and not Path(cfg.ckpt_path).exists():
         raise ConfigError(f"ckpt_path={cfg.ckpt_path!r} does not exist (resume needs a checkpoint written by affordvla.fit)")

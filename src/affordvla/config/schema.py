@@ -483,6 +483,9 @@ class TrainerConfig:
     compile: List[str] = option(default_factory=list, choices=COMPILE_PARTS)
     #: torch.compile mode (null: default)
     compile_mode: Optional[str] = option(None, choices=COMPILE_MODES)
+    #: a non-finite loss or gradient norm stops the run with a named error; N > 0 skips up to N such
+    #: steps over the run instead (no weight update; counted in train/nonfinite_skipped)
+    skip_nonfinite_steps: int = 0
 
 
 #: loggers logger.name takes
@@ -639,8 +642,32 @@ class ScaleConfig:
     stage1: Stage1Config = field(default_factory=Stage1Config)
 
 
-#: resume modes (the resume key)
+#: resume modes (resume.mode; the resume group's options resume=never / resume=auto)
 RESUME_MODES = ("never", "auto")
+
+#: keys a resumed run may change without naming them in resume.allow_changes (a dotted key or the
+#: prefix of a section): the step limit, logging, evaluation, checkpoint cadence, the run's own
+#: bookkeeping and pure speed settings; everything else must equal the checkpoint's config
+RESUMABLE_KEYS = (
+    "name", "run_dir", "ckpt_path", "resume", "dry_run", "hydra", "report", "logger", "record",
+    "trainer.max_steps", "trainer.log_every_n_steps", "trainer.enable_progress_bar", "trainer.val_check_interval",
+    "trainer.limit_val_batches", "trainer.num_sanity_val_steps", "trainer.skip_nonfinite_steps",
+    "trainer.compile", "trainer.compile_mode", "trainer.benchmark",
+    "callbacks.sim_eval", "callbacks.lr_monitor", "callbacks.checkpoint_every_n_steps", "callbacks.save_top_k",
+    "data.num_workers", "data.sources.*.root",
+)
+
+
+@dataclass
+class ResumeConfig:
+    """Where a run continues from (``resume=auto``: its own or the newest earlier run's last.ckpt)
+    and which config changes a resume accepts."""
+
+    #: never | auto (select with resume=auto / resume=never)
+    mode: str = option("never", choices=RESUME_MODES)
+    #: keys (dotted, or a section's prefix such as optim) a resumed run may change besides
+    #: RESUMABLE_KEYS; "data.fingerprint" accepts a different dataset
+    allow_changes: List[str] = field(default_factory=list)
 
 
 @dataclass
@@ -653,9 +680,10 @@ class FitConfig:
     run_dir: str = "runs/default"
     #: resume from this checkpoint (weights, optimizer, LR schedule, RNG, data position, stage, logger run id)
     ckpt_path: Optional[str] = None
-    #: auto resumes from <run_dir>/checkpoints/last.ckpt, else from the newest last.ckpt
-    #: of an earlier run of the same name (runs/<name>/*/), else starts fresh
-    resume: str = option("never", choices=RESUME_MODES)
+    #: resume=auto resumes from <run_dir>/checkpoints/last.ckpt, else from the newest last.ckpt
+    #: of an earlier run of the same name (runs/<name>/*/), else starts fresh; a resumed run whose
+    #: config differs from the checkpoint's is refused (resume.allow_changes)
+    resume: ResumeConfig = field(default_factory=ResumeConfig)
     #: check everything that can be checked without training (config, data if present, the model's
     #: shapes and parameter groups on the meta device, the strategy and batch plan), write
     #: <run_dir>/dry_run.json, and exit

@@ -60,6 +60,10 @@ class SyntheticDataModule(L.LightningDataModule):
     def check_data(self) -> None:
         """Generated data is valid by construction."""
 
+    def fingerprint(self) -> str:
+        """Generated data is a function of the data config (compared on resume on its own)."""
+        return "synthetic"
+
     def stats(self) -> dict[str, dict[str, list[float]]]:
         """Normalisation stats from the training split: {"state": {...}, "action": {...}}."""
         return {
@@ -125,6 +129,10 @@ class LeRobotDataModule(L.LightningDataModule):
                             "; ".join(str(p) for p in rep.problems[:3]))
             reports.append(rep)
         self.reports = reports
+
+    def fingerprint(self) -> str:
+        """The sources' fingerprints (:meth:`LeRobotReader.fingerprint`) and weights, in order."""
+        return ";".join(f"{r.fingerprint()}*{src.weight:g}" for r, src in zip(self.readers, self.cfg.sources))
 
     def bad_frames_skipped(self) -> int:
         """Frames that failed to decode during training and were skipped (data.skip_bad_frames)."""

@@ -26,7 +26,7 @@ from affordvla.config.schema import FitConfig
 from affordvla.config.store import compose_config, config_dir, experiment_files, register_configs
 from affordvla.training.checks import check_fit_config
 from affordvla.training.fit import rank_zero, run
-from affordvla.errors import ConfigError, InputError
+from affordvla.errors import CheckpointWriteError, ConfigError, InputError, TrainingDiverged
 
 
 MULTIRUN_FLAGS = {"-m", "--multirun"}
@@ -121,6 +121,11 @@ def _task(cfg: DictConfig, schedule) -> int:
     except InputError as exc:
         print(f"affordvla.fit: {exc}", file=sys.stderr)
         sys.exit(2)
+    except (TrainingDiverged, CheckpointWriteError) as exc:  # named, with the way on: no traceback
+        print(f"affordvla.fit: {exc}", file=sys.stderr)
+        sys.exit(1)
+    if result.get("preempted") is not None:  # the checkpoint is written; the message was printed
+        sys.exit(result["preempted"].code)
     if result.get("dry_run") is not None:
         print(f"[affordvla] dry run written to {result['run_dir']}/dry_run.json")
         return 0

@@ -29,7 +29,10 @@ from affordvla.training.dry_run import dry_run
 from affordvla.training.module import AffordVLAModule
 from affordvla.training.post_fit import finish
 from affordvla.training.progress import record_phase
+from affordvla.training.preemption import TrainingPreempted
 from affordvla.training.resume import find_resume_checkpoint, remove_stale_checkpoint_temps, stored_run_info
+from affordvla.training.resume_check import check_resume_config, check_resume_data
+from affordvla.training.run_lock import run_lock
 from affordvla.training.trainer import build_trainer
 from affordvla.utils.io import atomic_write_text
 
@@ -53,8 +56,10 @@ def quiet_third_party() -> None:
 
 def run(cfg: DictConfig, run_dir: Path | None = None, schedule=None) -> dict:
     """Train with a composed config; returns ``run_dir``, ``metrics``, ``checkpoint`` (and
-    ``report``). ``schedule``: the result of validating ``cfg`` (the command validates before the
-    run folder exists); without it ``cfg`` is validated here."""
+    ``report``), or, when a signal stopped it (:mod:`affordvla.training.preemption`), ``run_dir``,
+    ``checkpoint`` and ``preempted`` (the :class:`TrainingPreempted`). ``schedule``: the result of
+    validating ``cfg`` (the command validates before the run folder exists); without it ``cfg`` is
+    validated here. The run folder is locked for the run (:mod:`affordvla.training.run_lock`)."""
     quiet_third_party()
     run_dir = Path(run_dir or cfg.run_dir)
     if cfg.dry_run:
@@ -62,8 +67,19 @@ def run(cfg: DictConfig, run_dir: Path | None = None, schedule=None) -> dict:
     if schedule is None:
         schedule = check_fit_config(cfg)
     ckpt_path, run_dir = _resume_target(cfg, run_dir)
-    if ckpt_path is not None and rank_zero():
-        remove_stale_checkpoint_temps(run_dir / "checkpoints")
+    with run_lock(run_dir):
+        return _run_locked(cfg, run_dir, schedule, ckpt_path)
+
+
+def _run_locked(cfg: DictConfig, run_dir: Path, schedule, ckpt_path: Path | None) -> dict:
+    stored = None
+    if ckpt_path is not None:
+        # before anything is recorded, built or overwritten: the resumed run is the run it continues
+        stored = stored_run_info(ckpt_path)
+        check_resume_config(OmegaConf.to_container(cfg, resolve=True), stored.get("meta"), str(ckpt_path), schedule,
+                            stored.get("global_step"))
+        if rank_zero():
+            remove_stale_checkpoint_temps(run_dir / "checkpoints")
     if cfg.record.enabled:
         ensure_recorded(cfg, run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -73,21 +89,30 @@ def run(cfg: DictConfig, run_dir: Path | None = None, schedule=None) -> dict:
 
     datamodule = build_datamodule(cfg.data, cfg.action_head)
     datamodule.check_data()  # the data's start-up pass: every defect named with file/episode/frame
+    fingerprint = datamodule.fingerprint()
+    if stored is not None:
+        check_resume_data((stored.get("meta") or {}).get("data_fingerprint"), fingerprint, list(cfg.resume.allow_changes),
+                          str(ckpt_path), ", ".join(str(s.root) for s in cfg.data.get("sources") or []) or cfg.data.name)
     stats = datamodule.stats()
     atomic_write_text(run_dir / "norm_stats.json", json.dumps(stats, indent=1))
     policy = build_policy(cfg, stats)
     if cfg.trainer.compile:
         log.info("torch.compile for training: %s (mode %s)", ", ".join(compile_parts(
             policy, list(cfg.trainer.compile), cfg.trainer.compile_mode)), cfg.trainer.compile_mode or "default")
-    module = AffordVLAModule(policy, schedule, cfg.optim, checkpoint_meta(cfg, policy))
+    meta = {**checkpoint_meta(cfg, policy), "data_fingerprint": fingerprint}
+    module = AffordVLAModule(policy, schedule, cfg.optim, meta, skip_nonfinite_steps=cfg.trainer.skip_nonfinite_steps)
     n_params = sum(p.numel() for p in policy.parameters())
     log.info("run dir %s | %.2fM parameters | schedule %s", run_dir, n_params / 1e6,
              ", ".join(f"{s.name}[{s.start}:{s.end}] pool={s.pool_with}" for s in schedule.stages))
-    trainer = build_trainer(cfg, run_dir, resume=stored_run_info(ckpt_path) if ckpt_path is not None else None)
+    trainer = build_trainer(cfg, run_dir, resume=stored)
     if trainer.is_global_zero:
         _print_batch_plan(cfg, trainer, ckpt_path)
-    # weights_only: a checkpoint holds tensors and plain containers only; nothing arbitrary is unpickled
-    trainer.fit(module, datamodule=datamodule, ckpt_path=str(ckpt_path) if ckpt_path else None, weights_only=True)
+    try:
+        # weights_only: a checkpoint holds tensors and plain containers only; nothing arbitrary is unpickled
+        trainer.fit(module, datamodule=datamodule, ckpt_path=str(ckpt_path) if ckpt_path else None, weights_only=True)
+    except TrainingPreempted as stop:
+        log.warning("%s", stop.message())
+        return {"run_dir": str(run_dir), "checkpoint": stop.checkpoint, "preempted": stop, "metrics": None}
     return finish(cfg, run_dir, trainer, module, datamodule, schedule)
 
 
@@ -104,7 +129,7 @@ def _resume_target(cfg: DictConfig, run_dir: Path) -> tuple[Path | None, Path]:
         if not path.exists():
             raise ConfigError(f"ckpt_path={cfg.ckpt_path!r} does not exist")
         return path, run_dir
-    if cfg.resume != "auto":
+    if cfg.resume.mode != "auto":
         return None, run_dir
     found = find_resume_checkpoint(run_dir, cfg.name)
     if found is None:

@@ -16,6 +16,7 @@ from torchmetrics.classification import BinaryJaccardIndex
 from affordvla.config.schema import OptimConfig
 from affordvla.models.build import CHECKPOINT_KEY
 from affordvla.models.policy import AffordVLAPolicy, PolicyOutput
+from affordvla.training.guards import NonFiniteGuard, check_finite_weights
 from affordvla.training.optim import build_optimizer
 from affordvla.training.schedule import FREEZABLE, Stage, TrainingSchedule
 
@@ -40,8 +41,10 @@ class AffordVLAModule(L.LightningModule):
         schedule: TrainingSchedule,
         optim: OptimConfig,
         checkpoint_meta: dict[str, Any] | None = None,
+        skip_nonfinite_steps: int = 0,
     ) -> None:
         super().__init__()
+        self.guard = NonFiniteGuard(skip_nonfinite_steps)
         self.policy = policy
         self.schedule = schedule
         self.optim_cfg = optim
@@ -87,7 +90,19 @@ class AffordVLAModule(L.LightningModule):
         self.log("train/stage", float(stage.index), batch_size=bs)
         if not loss.requires_grad:
             raise RuntimeError(f"stage {stage.name!r} has nothing to train: check its freeze list and loss weights")
+        if self.guard.check_loss(self._trainer, loss, {"loss_act": out.loss_act, "loss_aff": out.loss_aff}):
+            # a skipped step: a zero loss over every trainable weight, so each rank's backward (and its
+            # gradient all-reduce) still runs; on_before_optimizer_step drops the (zero) gradients
+            loss = torch.stack([p.sum() for p in self.parameters() if p.requires_grad]).sum() * 0.0
+        if self.guard.limit:
+            self.log("train/nonfinite_skipped", float(self.guard.skipped), batch_size=bs)
         return loss
+
+    def on_before_optimizer_step(self, optimizer) -> None:
+        """The gradients of this step (reduced across ranks) are finite, or the step is skipped or stopped."""
+        if not type(self._trainer.strategy).__name__.endswith("DeepSpeedStrategy"):  # ZeRO holds its own gradients
+            self.guard.check_gradients(self._trainer, self._parts)
+        self.guard.drop_gradients_if_skipped(self.parameters())
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         bs = len(batch["instruction"])
@@ -122,11 +137,14 @@ class AffordVLAModule(L.LightningModule):
 
     # ----------------------------------------------------------------- checkpoints
     def on_save_checkpoint(self, checkpoint: dict) -> None:
+        # before anything is written: a checkpoint with NaN weights never replaces a good one
+        check_finite_weights(self.policy.named_parameters(), f"the checkpoint of step {self.global_step}")
         checkpoint[CHECKPOINT_KEY] = {
             **self.checkpoint_meta,
             "norm_stats": self.policy.normalizer.describe(),
             "schedule": self.schedule.describe(),
             "stage": self.stage.index,
+            "nonfinite_skipped": self.guard.skipped,
         }
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
@@ -151,3 +169,4 @@ class AffordVLAModule(L.LightningModule):
             if a and b and a != b:
                 raise ValueError(f"checkpoint {key} key is {b!r} but the data's is {a!r} (data.modality.{key})")
         self._applied_stage = None  # re-applied from global_step at the next batch
+        self.guard.skipped = int(meta.get("nonfinite_skipped", 0))

@@ -23,6 +23,8 @@ import torch
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
+from affordvla.errors import CheckpointWriteError
+from affordvla.models.build import CHECKPOINT_KEY
 from affordvla.utils.io import atomic_torch_save
 
 log = logging.getLogger("affordvla")
@@ -154,20 +156,56 @@ def logger_ids(trainer: L.Trainer) -> dict[str, str]:
 
 
 def stored_run_info(ckpt_path: str | Path) -> dict[str, Any]:
-    """``{"logger_ids": {...}, "global_step": N}`` saved in a checkpoint (to reopen the same wandb
-    run and continue the CSV log on resume)."""
+    """``{"logger_ids": {...}, "global_step": N, "meta": {...}}`` saved in a checkpoint: the ids reopen
+    the same wandb run and the step continues the CSV log on resume; ``meta`` is affordvla's
+    metadata (config, schedule, data fingerprint) the resumed run is compared with."""
     path = Path(ckpt_path)
     if path.is_dir():  # a DeepSpeed checkpoint folder: the client state lives in the model-states file
         files = sorted(path.glob("checkpoint/mp_rank_*_model_states.pt"))
         if not files:
-            return {"logger_ids": {}, "global_step": None}
+            return {"logger_ids": {}, "global_step": None, "meta": None}
         path = files[0]
     try:
         ckpt = torch.load(str(path), map_location="cpu", weights_only=True, mmap=True)
     except Exception as exc:  # noqa: BLE001
         log.warning("resume: could not read logger ids from %s: %s", path, exc)
-        return {"logger_ids": {}, "global_step": None}
-    return {"logger_ids": dict((ckpt.get(RUN_KEY) or {}).get("logger_ids") or {}), "global_step": ckpt.get("global_step")}
+        return {"logger_ids": {}, "global_step": None, "meta": None}
+    return {"logger_ids": dict((ckpt.get(RUN_KEY) or {}).get("logger_ids") or {}), "global_step": ckpt.get("global_step"),
+            "meta": ckpt.get(CHECKPOINT_KEY)}
+
+
+def tensor_bytes(obj: Any) -> int:
+    """The bytes of every tensor in a (nested) checkpoint: about what its file needs."""
+    if isinstance(obj, torch.Tensor):
+        return obj.nelement() * obj.element_size()
+    if isinstance(obj, dict):
+        return sum(tensor_bytes(v) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return sum(tensor_bytes(v) for v in obj)
+    return 0
+
+
+def checkpoint_write_error(path, exc: OSError, need: int | None) -> OSError:
+    """A failed checkpoint write as :class:`CheckpointWriteError` naming the path, the bytes it
+    needed and the space left (no space, a quota, a file-size limit); other OSErrors are returned as they are."""
+    import errno
+    import shutil
+
+    if exc.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+        return exc
+    path = Path(path)
+    try:
+        free = f"{shutil.disk_usage(path.parent).free / 1e6:.1f} MB free there"
+    except OSError:
+        free = "free space unknown"
+    need_text = f"about {need / 1e6:.1f} MB ({need} bytes)" if need else "an unknown number of bytes"
+    kind = {errno.ENOSPC: "no space left on the device", errno.EDQUOT: "the disk quota is exhausted",
+            errno.EFBIG: "the file-size limit was reached"}[exc.errno]
+    previous = f"the previous {path.name} is intact" if path.exists() else f"no earlier {path.name} existed"
+    return CheckpointWriteError(
+        exc.errno, f"cannot write checkpoint {path}: {kind} (it needs {need_text}; {free}); nothing was replaced, "
+        f"{previous}. Free space under {path.parent}, point run_dir at a larger file system, or keep fewer "
+        "checkpoints (callbacks.save_top_k, callbacks.checkpoint_every_n_steps)")
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
@@ -179,7 +217,10 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         if storage_options is not None:
             raise TypeError(f"AtomicCheckpointIO does not take storage_options (got {storage_options!r})")
         # 0600 like the mkstemp file it always was; the folder is fsynced too: the rename is durable
-        atomic_torch_save(checkpoint, path, fsync=True, fsync_dir=True, mode=0o600)
+        try:
+            atomic_torch_save(checkpoint, path, fsync=True, fsync_dir=True, mode=0o600)
+        except OSError as exc:
+            raise checkpoint_write_error(path, exc, tensor_bytes(checkpoint)) from exc
 
     def load_checkpoint(self, path, map_location: Any = None, weights_only: bool | None = None) -> dict[str, Any]:
         return super().load_checkpoint(path, map_location=map_location or "cpu",

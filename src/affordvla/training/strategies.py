@@ -17,6 +17,7 @@
 
 from __future__ import annotations
 
+import errno
 import logging
 import shutil
 from pathlib import Path
@@ -27,6 +28,7 @@ from lightning.fabric.utilities.seed import reset_seed
 from lightning.pytorch.accelerators import CPUAccelerator
 from lightning.pytorch.strategies import DDPStrategy, DeepSpeedStrategy
 
+from affordvla.training.resume import checkpoint_write_error
 from affordvla.utils.io import folder_temp, swap_folder
 
 log = logging.getLogger("affordvla")
@@ -71,7 +73,17 @@ class AffordDeepSpeedStrategy(DeepSpeedStrategy):
         if self.is_global_zero and tmp.exists():
             shutil.rmtree(tmp)
         self.barrier("affordvla_ckpt_tmp_clean")
-        super().save_checkpoint(checkpoint, tmp, storage_options)
+        error: OSError | None = None
+        try:
+            super().save_checkpoint(checkpoint, tmp, storage_options)
+        except OSError as exc:  # a full disk: every rank learns of it (no rank waits at the barrier below)
+            error = exc
+        if self.reduce_boolean_decision(error is not None, all=False):
+            if self.is_global_zero:
+                shutil.rmtree(tmp, ignore_errors=True)
+            need = sum(f.stat().st_size for f in target.rglob("*") if f.is_file()) if target.is_dir() else None
+            err = error or OSError(errno.ENOSPC, "another rank could not write its part")
+            raise checkpoint_write_error(target, err, need) from error
         self.barrier("affordvla_ckpt_written")
         if self.is_global_zero:
             swap_folder(tmp, target)  # the previous checkpoint waits as ``.<name>.old`` until this one is in place

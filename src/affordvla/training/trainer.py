@@ -17,6 +17,7 @@ from affordvla.training.ema import WeightEMA
 from affordvla.training.image_logger import MaskImageLogger
 from affordvla.training.loggers import ResumableCSVLogger
 from affordvla.training.precision import precision_plugin
+from affordvla.training.preemption import Preemption
 from affordvla.training.progress import PhaseTimer, StageProgressBar
 from affordvla.training.resume import AtomicCheckpointIO, ExactResume, StepCheckpoint
 from affordvla.training.sim_eval import SimEvalCallback
@@ -90,6 +91,8 @@ def build_callbacks(cfg: DictConfig, run_dir: Path, checkpointing: bool = True) 
         callbacks.append(StageProgressBar())
     if cb.sim_eval.enabled:
         callbacks.append(SimEvalCallback(cb.sim_eval, run_dir))
+    if checkpointing:  # a Checkpoint callback: Lightning runs it last, after StepCheckpoint
+        callbacks.append(Preemption(run_dir / "checkpoints"))
     return callbacks
 
 

@@ -134,7 +134,33 @@ def atomic_torch_save(obj: Any, path: str | Path, *, fsync: bool = True, fsync_d
     import torch
 
     with atomic_open(path, fsync=fsync, fsync_dir=fsync_dir, mode=mode) as fh:
-        torch.save(obj, fh)
+        out = _WriteErrors(fh)
+        try:
+            torch.save(obj, out)
+        except RuntimeError:
+            if out.error is not None:  # torch's zip writer reports a failed write as "unexpected pos"
+                raise out.error from None
+            raise
+
+
+class _WriteErrors:
+    """A binary file's ``write``, keeping the OSError (no space left, a quota, a size limit) that
+    torch's writer would otherwise turn into a RuntimeError without its errno."""
+
+    def __init__(self, fh: BinaryIO) -> None:
+        self.fh, self.error, self.written = fh, None, 0
+
+    def write(self, data) -> int:
+        try:
+            n = self.fh.write(data)
+        except OSError as exc:
+            self.error = exc
+            raise
+        self.written += n
+        return n
+
+    def flush(self) -> None:
+        self.fh.flush()
 
 
 def folder_temp(path: str | Path) -> Path:

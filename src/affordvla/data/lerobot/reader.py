@@ -8,6 +8,7 @@ sequential reads decode forward without seeking.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
@@ -485,6 +486,19 @@ class LeRobotReader:
                     )
 
     # ------------------------------------------------------------------ public API
+    def fingerprint(self) -> str:
+        """A cheap identity of the dataset on disk: SHA-256 over its metadata files' bytes and every
+        data/video file's path and size (not their bytes: a 100 GB dataset is fingerprinted in
+        milliseconds). A re-recorded, converted, trimmed or extended dataset gets another one."""
+        h = hashlib.sha256()
+        meta = self.root / "meta"
+        for path in sorted(p for p in meta.rglob("*") if p.is_file()):
+            h.update(str(path.relative_to(self.root)).encode() + b"\0" + path.read_bytes() + b"\0")
+        for folder in ("data", "videos"):
+            for path in sorted(p for p in (self.root / folder).rglob("*") if p.is_file()):
+                h.update(f"{path.relative_to(self.root)}:{path.stat().st_size}\0".encode())
+        return h.hexdigest()[:16]
+
     @property
     def num_frames(self) -> int:
         return len(self._cols["episode_index"])
