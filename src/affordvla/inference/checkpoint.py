@@ -93,6 +93,8 @@ def stored_config(config: dict[str, Any]) -> DictConfig:
     ah = config.get("action_head")
     if isinstance(ah, dict) and "block" not in ah:
         config["action_head"] = {**ah, "block": "adaln_zero"}
+    if isinstance(config.get("resume"), str):  # written before resume became a group (resume.mode)
+        config["resume"] = {"mode": config["resume"]}
     schema = OmegaConf.structured(FitConfig)
     dropped: list[str] = []
     config = _known_keys(schema, config, "", dropped)

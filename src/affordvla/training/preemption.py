@@ -11,7 +11,8 @@ all-reduce of a flag per step when there are several), then:
 
 1. ``<run_dir>/checkpoints/last.ckpt`` is written at that step, atomically as every checkpoint
    (skipped when the periodic checkpoint of that step was just written, e.g. when the signal came
-   during that write); the loggers are flushed;
+   during that write); Lightning then logs the step's metrics (and runs a validation due at that
+   step), the loggers are flushed, and the run stops before the next batch;
 2. on SIGUSR1, rank 0 asks SLURM to requeue the job (``scontrol requeue $SLURM_JOB_ID``, when
    ``scontrol`` is on PATH and the job id is set). SIGTERM does not requeue: ``scancel`` sends it,
    and SLURM's own preemption requeues a job itself where it is configured to;
@@ -93,6 +94,7 @@ class Preemption(Checkpoint):
     def __init__(self, dirpath: str | Path | None) -> None:
         self.dirpath = Path(dirpath) if dirpath is not None else None
         self.signum: int | None = None
+        self._pending: TrainingPreempted | None = None
         self._previous: dict[int, Any] = {}
 
     def state_dict(self) -> dict[str, Any]:
@@ -134,6 +136,8 @@ class Preemption(Checkpoint):
                            batch_idx: int) -> None:
         if trainer.fit_loop.epoch_loop._should_accumulate():  # a checkpoint only at an optimizer-step boundary
             return
+        if self._pending is not None:
+            return
         signum = self._agreed_signal(trainer)
         if not signum:
             return
@@ -147,13 +151,29 @@ class Preemption(Checkpoint):
                 trainer.save_checkpoint(path)
                 if cb is not None:
                     cb._last_global_step_saved = step
+        requeued = request_requeue() if signum in REQUEUE_SIGNALS and trainer.is_global_zero else None
+        self._pending = TrainingPreempted(signum, step, path, requeued)
+        # the exit waits for Lightning to log this step's metrics (after this hook) and to run the
+        # validation due at this step, so the run's log has every step up to the checkpoint
+
+    def _exit_if_pending(self, trainer: L.Trainer) -> None:
+        exc, self._pending = self._pending, None
+        if exc is None:
+            return
         for lg in trainer.loggers:
             lg.save()
-        requeued = request_requeue() if signum in REQUEUE_SIGNALS and trainer.is_global_zero else None
-        exc = TrainingPreempted(signum, step, path, requeued)
         if trainer.is_global_zero:
             print(f"[affordvla] {exc.message()}", file=sys.stderr, flush=True)
         raise exc
+
+    def on_train_batch_start(self, trainer: L.Trainer, pl_module: L.LightningModule, batch: Any, batch_idx: int) -> None:
+        self._exit_if_pending(trainer)
+
+    def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self._exit_if_pending(trainer)
+
+    def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self._exit_if_pending(trainer)
 
 
 __all__ = ["Preemption", "TrainingPreempted", "request_requeue", "slurm_job_id", "SIGNALS"]

@@ -78,6 +78,8 @@ def build_callbacks(cfg: DictConfig, run_dir: Path, checkpointing: bool = True) 
             every_n_train_steps=cb.checkpoint_every_n_steps,
             save_last=cb.save_last,
             save_top_k=cb.save_top_k,
+            # a moved or copied run folder resumes into its own last.ckpt (not last-v1.ckpt beside a stale one)
+            enable_version_counter=False,
         ))
     if cb.lr_monitor and cfg.logger.name != "none":
         callbacks.append(LearningRateMonitor(logging_interval="step"))  # one curve per param group (part)
