@@ -108,6 +108,48 @@ def test_two_process_zero2_resume_matches_the_straight_run(two_process_run, tmp_
     assert read_checkpoint(resumed / "checkpoints" / "last.ckpt")["global_step"] == 4
 
 
+def _preempt(run_dir: Path, how: str, bin_dir: Path, *overrides: str) -> subprocess.CompletedProcess:
+    """The fit under tests/fixtures/cluster/signal_fit.py: ``how`` (TERM:3, USR1:save) signals rank 0."""
+    env = {**ENV, "AFFORDVLA_TEST_SIGNAL": how, "SLURM_JOB_ID": "5151", "PATH": f"{bin_dir}{os.pathsep}{ENV['PATH']}"}
+    script = ROOT / "tests" / "fixtures" / "cluster" / "signal_fit.py"
+    return subprocess.run([sys.executable, str(script), *COMMON, f"run_dir={run_dir}", *overrides], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=420)
+
+
+@pytest.mark.parametrize("how, step", [("TERM:random", None), ("USR1:save", 2)])
+def test_two_process_zero2_preempted_by_a_signal_resumes_with_the_straight_runs_losses(two_process_run, tmp_path, how, step):
+    """A signal to rank 0 only (the other rank learns of it in the step's all-reduce): both ranks
+    write the sharded checkpoint of that step and exit 128+signal; SIGUSR1 asks the (fake) scontrol
+    to requeue. ``resume=auto`` then continues with the losses of the uninterrupted run."""
+    import random
+    import signal as _signal
+
+    run, _ = two_process_run
+    if step is None:
+        step = random.choice([1, 3])  # steps without a periodic checkpoint
+        how = f"TERM:{step}"
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "scontrol").write_text(f"#!/bin/sh\necho \"$@\" >> {tmp_path / 'scontrol.log'}\n")
+    (bin_dir / "scontrol").chmod(0o755)
+    preempted = tmp_path / "preempted"
+    proc = _preempt(preempted, how, bin_dir, "trainer.devices=2")
+    sig = _signal.SIGTERM if how.startswith("TERM") else _signal.SIGUSR1
+    assert proc.returncode == 128 + sig, f"{how}: exit {proc.returncode}\n{proc.stdout[-2000:]}{proc.stderr[-4000:]}"
+    assert f"{_signal.Signals(sig).name} at training step {step}: wrote checkpoint" in proc.stderr, proc.stderr[-3000:]
+    requeues = (tmp_path / "scontrol.log").read_text().split() if (tmp_path / "scontrol.log").exists() else []
+    assert requeues == (["requeue", "5151"] if sig == _signal.SIGUSR1 else []), requeues
+    ckpts = preempted / "checkpoints"
+    assert not list(ckpts.glob(".*")), f"temporary checkpoint folders left: {sorted(p.name for p in ckpts.iterdir())}"
+    assert read_checkpoint(ckpts / "last.ckpt")["global_step"] == step
+    _fit(preempted, "trainer.devices=2", "resume=auto")
+    straight, again = _losses(run), _losses(preempted)
+    assert sorted(again) == sorted(straight) == [0, 1, 2, 3], (sorted(again), sorted(straight))
+    for s in straight:
+        assert again[s] == straight[s], f"{how}, step {s + 1}: {again[s]!r} != {straight[s]!r}"
+    assert read_checkpoint(ckpts / "last.ckpt")["global_step"] == 4
+
+
 def test_one_process_zero2_with_gradient_accumulation_from_the_trainer(tmp_path):
     proc = _fit(tmp_path, "trainer.devices=1", "trainer.accumulate_grad_batches=2", "trainer.max_steps=2", "schedule=one_stage_pred",
                 "callbacks.checkpoint_every_n_steps=null", "schedule.stages.0.fraction=null", "schedule.stages.0.steps=null")

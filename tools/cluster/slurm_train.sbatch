@@ -6,7 +6,9 @@
 #   sbatch --nodes=2 tools/cluster/slurm_train.sbatch experiment=libero_afford_vla
 #   sbatch --nodes=2 tools/cluster/slurm_train.sbatch experiment=libero_afford_vla resume=auto   # after a preemption
 #
-# Every extra argument is a fit override. The run dir is fixed per experiment and job name (not a
+# SIGTERM (scancel, preemption) also checkpoints at the current step, without a requeue
+# (affordvla.training.preemption). The run folder is locked (.affordvla.lock); the requeued job
+# (same SLURM job id) takes the lock over. Every extra argument is a fit override. The run dir is fixed per experiment and job name (not a
 # timestamp, which every task would compute for itself), so `resume=auto` continues the same run.
 #SBATCH --job-name=affordvla
 #SBATCH --nodes=2
@@ -14,7 +16,7 @@
 #SBATCH --gpus-per-node=4
 #SBATCH --cpus-per-task=12
 #SBATCH --time=48:00:00
-#SBATCH --signal=SIGUSR1@120         # Lightning saves and requeues on SIGUSR1 before the time limit
+#SBATCH --signal=SIGUSR1@120         # 2 min before the limit: last.ckpt at the current step, scontrol requeue, exit 138
 #SBATCH --requeue
 #SBATCH --output=%x-%j.out
 set -euo pipefail

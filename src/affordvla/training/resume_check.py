@@ -3,7 +3,7 @@ in the checkpoint, key by key, before any data or model is built.
 
 Keys in :data:`~affordvla.config.schema.RESUMABLE_KEYS` (the step limit, logging, evaluation,
 checkpoint cadence, speed settings) may change; any other difference, or a different dataset
-(:meth:`fingerprint` of the data module, checked once the data is opened), is refused with a
+(``fingerprint()`` of the data module, checked once the data is opened), is refused with a
 :class:`~affordvla.errors.ConfigError` listing each key with its stored and its new value, unless
 the user names the key (or a section prefix) in ``resume.allow_changes=[...]``. A changed step
 limit that moves the boundaries of the schedule's stages (stage lengths given as fractions) is a
@@ -85,7 +85,7 @@ def _stage_at(stages: list[dict], step: int) -> dict:
 def check_resume_config(cfg_dict: dict, stored: dict | None, ckpt: str, schedule=None, step: int | None = None) -> list[str]:
     """Raise :class:`ConfigError` if the composed config ``cfg_dict`` differs from the checkpoint's
     ``stored`` metadata's config in a key a resume may not change; returns the accepted differences
-    (logged). With ``schedule`` (the new resolved :class:`TrainingSchedule`) and the checkpoint's
+    (logged). With ``schedule`` (the new resolved :class:`~affordvla.training.schedule.TrainingSchedule`) and the checkpoint's
     ``step``: a new step limit that puts that step in another stage than the stored schedule did
     (stage lengths given as fractions) is refused too; one that only moves the current stage's
     bounds (and with them its LR curve) is what extending a run means, and accepted."""
