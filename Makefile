@@ -8,7 +8,7 @@ export TRANSFORMERS_OFFLINE := 1
 export WANDB_MODE ?= offline
 export TOKENIZERS_PARALLELISM := false
 
-.PHONY: setup setup-benchmarks sim-venv libero-venv maniskill-venv libero-plus-assets test test-all demo demo-spread demo-ablations ablate-tiny reproduce-cpu record-libero libero-spatial-cpu reproduce-libero-cpu bench bench-train bench-loader lerobot-venv gpu-wheels gpu-check compat clean
+.PHONY: setup setup-benchmarks sim-venv libero-venv maniskill-venv libero-plus-assets test test-all demo demo-spread demo-ablations ablate-tiny reproduce-cpu record-libero libero-spatial-cpu reproduce-libero-cpu bench bench-train bench-soak bench-loader lerobot-venv gpu-wheels gpu-check compat clean
 
 setup: $(STAMP) sim-venv
 
@@ -114,6 +114,12 @@ bench: setup
 # per-part profile of one step (needs the demo's dataset: make demo records it)
 bench-train: setup
 	$(PY) benchmarks/bench_train_throughput.py
+
+# the policy server under 8 stand-in clients for 10 minutes (MINUTES=N): requests/s, p50/p99 and
+# resident memory per minute, memory growth from minute 2 (benchmarks/results/server_soak)
+MINUTES ?= 10
+bench-soak: setup
+	$(PY) benchmarks/bench_server_soak.py --minutes $(MINUTES)
 
 # LeRobot itself, in a side venv (it cannot share .venv): interop tests and the loader benchmark
 lerobot-venv:
