@@ -399,12 +399,11 @@ def test_timestamp_beyond_video_end(tmp_path, av1_dataset):
     ts[-1] = 5.0  # the last frame of episode 2 claims to be at 5 s (its video ends at 2.6 s)
     t = t.set_column(t.schema.get_field_index("timestamp"), "timestamp", pa.array(ts, pa.float32()))
     pq.write_table(t, data)
-    with LeRobotReader(d) as r:
-        assert r.frames(CAMS[0], [0, 5]).shape == (2, H, W, 3)
-        with pytest.raises(DatasetFormatError) as exc:
-            r.frames(CAMS[0], [r.num_frames - 1])
+    # caught when the dataset is opened (the timestamps must step by 1/fps), before any frame is decoded
+    with pytest.raises(DatasetFormatError) as exc:
+        LeRobotReader(d)
     msg = str(exc.value)
-    assert "file-000.mp4" in msg and "episode 2" in msg and "frame_index 11" in msg and "6.500000" in msg
+    assert "episode 2" in msg and "step by 4.000000 s at frame_index 11" in msg and "fps=10" in msg, msg
 
 
 def test_tolerance_window(tmp_path):
