@@ -40,6 +40,7 @@ import os
 import platform
 import statistics
 import sys
+import time
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -86,18 +87,52 @@ def recorded_observations(policy, cfg, n: int = 32) -> tuple[list[dict], str]:
              "instruction": words[i % len(words)]} for i in range(n)], "synthetic frames"
 
 
-def measure(server, observations, clients: int, seconds: float) -> dict:
+def collect(procs, results, timeout_s: float, poll_s: float = 0.5) -> list[dict]:
+    """One result per client process from ``results``, waiting at most ``timeout_s`` in all. A
+    client that exits without its result (it crashed, or was killed) fails the cell at once, naming
+    it and its exit code, instead of the wait running to its end; on any exit from here the clients
+    still running are terminated (a time-out, an error, the GPU check's section deadline)."""
+    import queue
+
+    out, deadline = [], time.monotonic() + timeout_s
+    try:
+        while len(out) < len(procs):
+            try:
+                out.append(results.get(timeout=poll_s))
+                continue
+            except queue.Empty:
+                pass
+            dead = [(i, p.exitcode) for i, p in enumerate(procs) if p.exitcode is not None and p.exitcode != 0]
+            if dead:
+                raise RuntimeError(f"stand-in client(s) {', '.join(f'#{i} (exit code {c})' for i, c in dead)} died "
+                                   f"without a result; {len(out)} of {len(procs)} results came back")
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{len(procs) - len(out)} of {len(procs)} stand-in clients sent no result in "
+                                   f"{timeout_s:.0f} s")
+        return out
+    finally:
+        for p in procs:
+            p.join(timeout=0 if len(out) < len(procs) else 30)
+            if p.is_alive():
+                p.terminate()
+                p.join(timeout=5)
+            if p.is_alive():
+                p.kill()
+
+
+def measure(server, observations, clients: int, seconds: float, client=None) -> dict:
+    """``clients`` stand-in client processes (``client``: the function each runs, default
+    serving_client.run_client) against ``server`` for ``seconds``."""
     from serving_client import run_client
 
     ctx = mp.get_context("spawn")
     barrier, results = ctx.Barrier(clients), ctx.Queue()
-    procs = [ctx.Process(target=run_client, args=(server.url, observations, seconds, c, barrier, results))
+    procs = [ctx.Process(target=client or run_client, args=(server.url, observations, seconds, c, barrier, results))
              for c in range(clients)]
     for p in procs:
         p.start()
-    out = [results.get(timeout=seconds + 300) for _ in procs]
-    for p in procs:
-        p.join(timeout=30)
+    # the clients' start (spawn, ~1-2 s each on 2 cores), the run, then a margin for the last replies
+    out = collect(procs, results, timeout_s=seconds + 60 + 5 * clients)
     lat = [x for r in out for x in r["latency_ms"]]
     sizes = [x for r in out for x in r["batch_size"]]
     waits = [x for r in out for x in r["queue_ms"]]
@@ -107,11 +142,14 @@ def measure(server, observations, clients: int, seconds: float) -> dict:
             "queue_ms_median": statistics.median(waits), "mean_batch_size": sum(sizes) / len(sizes)}
 
 
-def stand_in_clients(policy, cfg, workers: list[int], seconds: float) -> tuple[list[dict], str]:
+def stand_in_clients(policy, cfg, workers: list[int], seconds: float, rows: list | None = None,
+                     on_row=None) -> tuple[list[dict], str]:
+    """Part 1's rows, appended to ``rows`` (a new list by default) as each cell ends, ``on_row(row)``
+    called after each (the GPU check saves its JSON there)."""
     from affordvla.inference.server import PolicyServer
 
     observations, source = recorded_observations(policy, cfg)
-    rows = []
+    rows = [] if rows is None else rows
     for w_i, w in enumerate(workers):
         order = list(MODES)
         order = order[w_i % len(order):] + order[: w_i % len(order)]  # rotate which mode goes first
@@ -127,6 +165,8 @@ def stand_in_clients(policy, cfg, workers: list[int], seconds: float) -> tuple[l
             finally:
                 server.stop()
             rows.append(row)
+            if on_row is not None:
+                on_row(row)
             print(f"[bench_serving] W={w} {mode:>19}: {row['requests_per_s']:.2f} req/s, median "
                   f"{row['latency_ms']['median']:.0f} ms, max {row['latency_ms']['max']:.0f} ms, "
                   f"mean batch {row['mean_batch_size']:.2f}", flush=True)

@@ -12,7 +12,7 @@ def run_client(url: str, observations: list, seconds: float, seed: int, barrier,
 
     latencies, waits, sizes = [], [], []
     with PolicyClient(url, timeout=120) as client:
-        barrier.wait()
+        barrier.wait(timeout=120)  # a sibling that died before the start breaks the barrier: no hang
         start = time.perf_counter()
         i = 0
         while time.perf_counter() - start < seconds:

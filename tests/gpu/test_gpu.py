@@ -5,7 +5,7 @@ them on a lent machine (tools/gpu/gpu_check.py) and puts their outcome in its JS
 * DeepSpeed ZeRO-2 on one GPU with NCCL, bf16 (every parameter bf16, no autocast);
 * fp32 vs bf16 agreement of the tiny policy's training loss and predicted actions;
 * ``predict_action`` on CUDA (fp32 actions on the device, bf16 weights);
-* which SDPA backend the attention layers actually ran (profiler kernel names), written to
+* which SDPA backend the attention layers actually ran (the profiler's ATen operator names), written to
   ``$AFFORDVLA_GPU_REPORT`` when set.
 """
 
@@ -57,6 +57,7 @@ def test_bf16_mixed_training_steps(tmp_path):
 
 
 def test_deepspeed_zero2_one_gpu_nccl_bf16(tmp_path):
+    pytest.importorskip("deepspeed", reason="deepspeed is not importable (not in the carried .gpu-wheels bundle?)")
     out = _fit(tmp_path, "trainer=deepspeed_zero2", "trainer.devices=1", "trainer.precision=bf16-mixed",
                "callbacks.checkpoint_every_n_steps=4")
     states = torch.load(tmp_path / "checkpoints" / "last.ckpt" / "checkpoint" / "mp_rank_00_model_states.pt",
@@ -113,22 +114,23 @@ def test_predict_action_on_cuda_returns_fp32_on_the_device():
 
 
 def test_sdpa_backend_actually_used():
-    """The kernels the attention layers launched, from the profiler: a fused backend (flash,
-    memory-efficient or cuDNN attention), not the math fallback."""
+    """The attention operators the policy's forward dispatched to, from the profiler's ATen names
+    (tests/gpu/sdpa.py): every call a fused backend (flash, memory-efficient or cuDNN attention),
+    none the math fallback. Kernel names are not used: GEMM kernels can be called cutlass_*."""
     from torch.profiler import ProfilerActivity, profile
+
+    from tests.gpu.sdpa import fused_only, sdpa_backends
 
     policy, batch = _tiny_policy()
     policy = policy.to("cuda", torch.bfloat16)
     batch = {k: (v.cuda() if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
     policy.predict_action(batch)
-    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+    with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
         policy.predict_action(batch)
         torch.cuda.synchronize()
-    names = sorted({e.key for e in prof.key_averages()})
-    fused = {kind: [n for n in names if any(w in n.lower() for w in words)]
-             for kind, words in {"flash": ("flash",), "mem_efficient": ("efficient", "fmha", "cutlass"),
-                                 "cudnn": ("cudnn",)}.items()}
-    used = {k: len(v) for k, v in fused.items()}
-    _report("sdpa_backend", {"kernels": {k: v[:5] for k, v in fused.items()}, "counts": used,
-                             "math_fallback_softmax_kernels": len([n for n in names if "softmax" in n.lower()])})
-    assert any(used.values()), names[:40]
+    averages = prof.key_averages()
+    counts = sdpa_backends(averages)
+    kernels = sorted({e.key for e in averages if "attention" in e.key.lower() or "fmha" in e.key.lower()
+                      or "flash" in e.key.lower()})
+    _report("sdpa_backend", {"calls_per_backend": counts, "attention_kernels": kernels[:10]})
+    assert fused_only(counts), counts

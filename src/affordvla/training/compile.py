@@ -53,9 +53,15 @@ def _cpu_only(policy: nn.Module) -> bool:
 
 
 def compile_parts(policy: nn.Module, parts: Sequence[str], mode: Optional[str] = None,
-                  dynamic: Optional[bool] = None) -> List[str]:
+                  dynamic: Optional[bool] = None, when: str = "training") -> List[str]:
     """Compile the ``forward`` of every module of ``parts`` in place; returns the compiled parts
-    (a part the policy lacks, e.g. no affordance head, is skipped). Idempotent."""
+    (a part the policy lacks, e.g. no affordance head, is skipped). Idempotent.
+
+    ``when="training"``: the compiled code runs only where autograd records (see the module's
+    docstring); ``"always"``: under ``no_grad`` / inference mode too (inference latency: the GPU
+    check's compiled ``predict_action``)."""
+    if when not in ("training", "always"):
+        raise ValueError(f"compile_parts: when={when!r}; valid: training, always")
     forced = os.environ.get("ATEN_CPU_CAPABILITY")
     if forced and _cpu_only(policy):
         # inductor's C++ kernels follow the CPU's own ISA, ATen's the forced one: with torch 2.13 the
@@ -75,7 +81,9 @@ def compile_parts(policy: nn.Module, parts: Sequence[str], mode: Optional[str] =
         for m, method in targets:
             flag = f"{_COMPILED}_{method}"
             if not getattr(m, flag, False):
-                setattr(m, method, _training_only(getattr(m, method), mode, dynamic))
+                eager = getattr(m, method)
+                setattr(m, method, _training_only(eager, mode, dynamic) if when == "training"
+                        else _always(eager, mode, dynamic))
                 setattr(m, flag, True)
         if targets:
             done.append(part)
@@ -93,6 +101,12 @@ def _training_only(eager: Callable, mode: Optional[str], dynamic: Optional[bool]
 
     call.__wrapped__ = eager  # type: ignore[attr-defined]
     return call
+
+
+def _always(eager: Callable, mode: Optional[str], dynamic: Optional[bool]) -> Callable:
+    compiled = torch.compile(eager, mode=None if mode == "default" else mode, dynamic=dynamic)
+    compiled.__wrapped__ = eager  # type: ignore[attr-defined]
+    return compiled
 
 
 def is_compiled(module: nn.Module, method: str = "forward") -> bool:

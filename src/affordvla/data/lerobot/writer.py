@@ -28,7 +28,6 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-import av
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -56,7 +55,7 @@ from ._common import (
 )
 from .errors import DatasetFormatError
 from .stats import ImageStats, to_json, vector_stats
-from .video import DEFAULT_CRF, DEFAULT_GOP, VideoEncoder, resolve_codec
+from .video import DEFAULT_CRF, DEFAULT_GOP, VideoEncoder, require_av, resolve_codec
 
 log = logging.getLogger(__name__)
 
@@ -448,7 +447,7 @@ class LeRobotWriter:
     def _probe_video(self, key: str, path: Path) -> None:
         if key in self._video_info:
             return
-        with av.open(str(path)) as c:
+        with require_av(f"checking the video {path}").open(str(path)) as c:
             s = c.streams.video[0]
             self._video_info[key] = {
                 "video.height": s.codec_context.height,
