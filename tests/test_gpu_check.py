@@ -140,13 +140,16 @@ def test_the_gpu_tests_time_out_kills_pytest_and_its_children(tmp_path, monkeypa
 
     pids = tmp_path / "pids"
     fake = ("import subprocess, sys, time; c = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(120)']); "
-            f"open({str(pids)!r}, 'w').write(f'{{c.pid}}'); time.sleep(120)")
+            f"open({str(pids)!r}, 'w').write(f'{{c.pid}}'); print('tests/gpu/test_gpu.py::test_quick PASSED', flush=True); "
+            "time.sleep(120)")
     monkeypatch.setattr(gpu_check, "GPU_TESTS_CMD", [sys.executable, "-c", fake])
     result = {}
     t0 = time.perf_counter()
     gpu_check.run_sections(_runner_args(tmp_path), ["gpu_tests"], {"gpu_tests": 4}, 4, result, lambda: None)
     assert time.perf_counter() - t0 < 15
     assert "timed_out" in result["gpu_tests"], result["gpu_tests"]
+    # no junit from a killed pytest: the outcomes come from its -v lines
+    assert [(t["test"], t["outcome"]) for t in result["gpu_tests"]["tests"]] == [("test_quick", "passed")]
     child = int(pids.read_text())
     deadline = time.time() + 5
     while time.time() < deadline and Path(f"/proc/{child}").exists() and "Z" not in _proc_state(child):
@@ -196,7 +199,7 @@ def test_the_out_of_memory_ladder_tries_the_papers_setting_first_then_micro_batc
 
 
 def test_two_micro_batches_compute_the_same_step_as_one_batch(tmp_path):
-    """The ladder's 2x8 rung trains on the same samples: its gradient is the full batch's."""
+    """The ladder's 2x8 rung runs: two forward + backward passes of half the batch, one optimizer step."""
     import gpu_check
 
     args = _runner_args(tmp_path)

@@ -43,9 +43,11 @@ def _tiny_wheel(folder: Path, version: str) -> Path:
     return wheel
 
 
-def _install(*args: str | Path) -> subprocess.CompletedProcess:
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+def _install(*args: str | Path, optional: str | None = None) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "OPTIONAL_MODULES")}
     env["PYTHON"] = sys.executable
+    if optional is not None:
+        env["OPTIONAL_MODULES"] = optional
     return subprocess.run(["bash", str(INSTALL), *map(str, args)], env=env, capture_output=True, text=True, timeout=120)
 
 
@@ -75,6 +77,22 @@ def test_install_wheels_installs_into_target_only(tmp_path):
     assert "install_wheels: ERROR: with PYTHONPATH=" in proc.stderr
 
 
+def test_an_optional_module_that_does_not_import_is_listed_not_fatal(tmp_path):
+    """deepspeed and websockets are optional (only the ZeRO-2 test and estimate, and serving, need
+    them): one that does not import is a warning and a line in TARGET/MISSING_OPTIONAL.txt, and the
+    install succeeds, so the GPU check keeps every other section."""
+    target = tmp_path / "target"
+    wheels = _tiny_wheel(tmp_path / "w", "0.1").parent
+    proc = _install(wheels, target, "tinygpupkg", optional="no_such_optional_module tinygpupkg")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "WARNING: optional no_such_optional_module does not import" in proc.stderr
+    missing = (target / "MISSING_OPTIONAL.txt").read_text()
+    assert missing.startswith("no_such_optional_module: ModuleNotFoundError") and "tinygpupkg" not in missing
+    # all there: the list is gone (a rerun does not keep an old one)
+    proc = _install(wheels, target, "tinygpupkg", optional="tinygpupkg")
+    assert proc.returncode == 0 and not (target / "MISSING_OPTIONAL.txt").exists()
+
+
 def test_install_wheels_fails_clearly_without_wheels(tmp_path):
     proc = _install(tmp_path / "missing", tmp_path / "target")
     assert proc.returncode != 0
@@ -88,7 +106,7 @@ def test_install_wheels_fails_clearly_without_wheels(tmp_path):
 
 
 def test_gpu_scripts_parse():
-    for script in ("build_wheels.sh", "install_wheels.sh", "build_compat_venv.sh"):
+    for script in ("build_wheels.sh", "install_wheels.sh", "build_compat_venv.sh", "gpu_check.sh"):
         proc = subprocess.run(["bash", "-n", str(ROOT / "tools" / "gpu" / script)], capture_output=True, text=True)
         assert proc.returncode == 0, f"{script}: {proc.stderr}"
 

@@ -51,23 +51,6 @@ def _fit(tmp_path: Path, *overrides: str) -> dict:
     return {"stdout": proc.stdout, "metrics": metrics}
 
 
-def test_bf16_mixed_training_steps(tmp_path):
-    out = _fit(tmp_path, "trainer.precision=bf16-mixed")
-    _report("bf16_mixed_training", {"metrics": out["metrics"]})
-
-
-def test_deepspeed_zero2_one_gpu_nccl_bf16(tmp_path):
-    pytest.importorskip("deepspeed", reason="deepspeed is not importable (not in the carried .gpu-wheels bundle?)")
-    out = _fit(tmp_path, "trainer=deepspeed_zero2", "trainer.devices=1", "trainer.precision=bf16-mixed",
-               "callbacks.checkpoint_every_n_steps=4")
-    states = torch.load(tmp_path / "checkpoints" / "last.ckpt" / "checkpoint" / "mp_rank_00_model_states.pt",
-                        weights_only=False, map_location="cpu")
-    assert states["module"]["policy.action_head.cond_proj.weight"].dtype == torch.bfloat16
-    assert states["module"]["policy.normalizer.state.min"].dtype == torch.float32
-    assert "DeepSpeed process group backend: nccl" in out["stdout"]
-    _report("deepspeed_zero2_one_gpu", {"metrics": out["metrics"]})
-
-
 def _tiny_policy():
     from affordvla.training.checks import check_fit_config
     from affordvla.data.datamodule import build_datamodule
@@ -134,3 +117,21 @@ def test_sdpa_backend_actually_used():
                       or "flash" in e.key.lower()})
     _report("sdpa_backend", {"calls_per_backend": counts, "attention_kernels": kernels[:10]})
     assert fused_only(counts), counts
+
+
+# the two `fit` subprocesses last: the slowest, so a time-out costs the quick tests nothing
+def test_bf16_mixed_training_steps(tmp_path):
+    out = _fit(tmp_path, "trainer.precision=bf16-mixed")
+    _report("bf16_mixed_training", {"metrics": out["metrics"]})
+
+
+def test_deepspeed_zero2_one_gpu_nccl_bf16(tmp_path):
+    pytest.importorskip("deepspeed", reason="deepspeed is not importable (not in the carried .gpu-wheels bundle?)")
+    out = _fit(tmp_path, "trainer=deepspeed_zero2", "trainer.devices=1", "trainer.precision=bf16-mixed",
+               "callbacks.checkpoint_every_n_steps=4")
+    states = torch.load(tmp_path / "checkpoints" / "last.ckpt" / "checkpoint" / "mp_rank_00_model_states.pt",
+                        weights_only=False, map_location="cpu")
+    assert states["module"]["policy.action_head.cond_proj.weight"].dtype == torch.bfloat16
+    assert states["module"]["policy.normalizer.state.min"].dtype == torch.float32
+    assert "DeepSpeed process group backend: nccl" in out["stdout"]
+    _report("deepspeed_zero2_one_gpu", {"metrics": out["metrics"]})

@@ -78,14 +78,14 @@ PLAN_S = {"environment": 10, "latency": 180, "training": 110, "gpu_tests": 80, "
 SETUP_S = 25
 PLANNED_TOTAL_S = SETUP_S + sum(PLAN_S.values())
 #: the smoke mode's plan on 2 CPU cores (the rehearsal's budget; measured there, see benchmarks/README.md)
-SMOKE_PLAN_S = {"environment": 15, "latency": 100, "training": 40, "gpu_tests": 40, "serving": 60}
+SMOKE_PLAN_S = {"environment": 15, "latency": 170, "training": 40, "gpu_tests": 40, "serving": 60}
 #: modules each section needs beyond torch / transformers / lightning (on the lent machine): from the
 #: .gpu-wheels bundle. A missing one skips the section with this message instead of crashing it.
 NEEDS = {"latency": ("hydra", "omegaconf"), "training": ("hydra", "omegaconf"),
          "gpu_tests": ("hydra", "omegaconf"), "serving": ("hydra", "omegaconf", "websockets")}
 BUNDLE_MODULES = ("hydra", "omegaconf", "deepspeed", "websockets")
 #: pytest as the gpu_tests section runs it (tests replace it to rehearse a time-out)
-GPU_TESTS_CMD = [sys.executable, "-m", "pytest", "-q", "-m", "gpu", "-p", "no:cacheprovider", "tests/gpu"]
+GPU_TESTS_CMD = [sys.executable, "-m", "pytest", "-v", "-m", "gpu", "-p", "no:cacheprovider", "tests/gpu"]
 #: regional torch.compile of the policy for inference (affordvla.training.compile.PARTS)
 COMPILE_PARTS = ("language_model", "vision", "action_head", "affordance_head")
 #: the variant compiled first (see latency())
@@ -93,8 +93,9 @@ COMPILE_ORDER = ("full", "baseline")
 #: planned seconds to compile one variant's regions on an H100, with the first one's measured time
 #: used for the second: both variants compile only when both fit (the overhead ratio needs both)
 COMPILE_EST_S = 60.0
-#: the same for the tiny model on 2 CPU cores (inductor's C++ backend; measured in the rehearsal)
-SMOKE_COMPILE_EST_S = 40.0
+#: the same for the tiny model on 2 CPU cores, inductor's C++ backend with a cold cache as on a fresh
+#: machine (measured: the full variant 61.7 s under torch 2.13, ~100 s under the lent stack's 2.11)
+SMOKE_COMPILE_EST_S = 100.0
 
 
 class SectionTimeout(BaseException):
@@ -260,9 +261,10 @@ def compile_decision(left_s: float, first_compile_s: float | None, smoke: bool, 
     """Whether to compile (one decision for both variants, taken before either compiles: the
     overhead ratio needs both), from the seconds left in the section and the planned compile time
     per variant; ``second``: checked again before the second variant with the first's real cost
-    (the second reuses most of the first's compiled regions, planned at half of it)."""
+    (the second reuses most of the first's compiled regions, planned at 30% of it: measured on CPU
+    with a cold inductor cache, 61.7 s then 11.0 s)."""
     per = first_compile_s if first_compile_s is not None else (SMOKE_COMPILE_EST_S if smoke else COMPILE_EST_S)
-    need = (0.5 * per if second else 1.5 * per) + 10  # and the timed repeats
+    need = (0.3 * per if second else 1.3 * per) + 10  # and the timed repeats
     if left_s < need:
         return False, (f"{left_s:.0f} s left in the section, "
                        f"{'the second variant' if second else 'both variants'} need ~{need:.0f} s")
@@ -348,17 +350,24 @@ def is_oom(exc: BaseException) -> bool:
     return isinstance(exc, torch.cuda.OutOfMemoryError) or "out of memory" in str(exc).lower()
 
 
-def oom_ladder(attempts, run_one: Callable[[dict], dict], rows: list, save: Callable[[], None] = lambda: None) -> dict | None:
+def oom_ladder(attempts, run_one: Callable[[dict], dict], rows: list, save: Callable[[], None] = lambda: None,
+               cleanup: Callable[[], None] = lambda: None) -> dict | None:
     """Run the attempts in order until one does not run out of memory; every attempt's row is
     appended to ``rows`` (out of memory: ``error`` and ``fell_back``). Returns the row that ran, or
-    ``None`` when every rung ran out of memory. Errors other than out of memory propagate."""
+    ``None`` when every rung ran out of memory. Errors other than out of memory propagate.
+    ``cleanup`` runs after each out of memory, once its traceback (and the activations its frames
+    hold) is gone: the next rung starts from an emptied cache."""
     for i, attempt in enumerate(attempts):
+        oom = None
         try:
             row = run_one(dict(attempt))
         except Exception as exc:  # noqa: BLE001 - only out of memory goes down the ladder
             if not is_oom(exc):
                 raise
-            rows.append({**attempt, "error": f"out of memory: {str(exc)[:200]}",
+            oom = f"out of memory: {str(exc)[:200]}"
+        if oom is not None:
+            cleanup()
+            rows.append({**attempt, "error": oom,
                          **({"fell_back": attempts[i + 1]["run"]} if i + 1 < len(attempts) else {})})
             save()
             continue
@@ -427,7 +436,7 @@ def train_steps(args, attempt: dict) -> dict:
                 "trainable_parameters": sum(p.numel() for p in trainable), "frozen": sorted(freeze),
                 "stage": stage.name, **memory_row(args.device)}
     finally:
-        policy = opt = batch = chunks = step = None  # noqa: F841 - released before the next run
+        policy = opt = batch = chunks = step = groups = trainable = None  # noqa: F841 - released before the next run
         _free(args.device)
 
 
@@ -436,7 +445,7 @@ def training(args, clock: Clock, out: dict, save: Callable[[], None]) -> None:
     out.update(gpu_class="H200-size (>=120 GB)" if big else "below 120 GB (H100-size)",
                precision="bf16 weights, gradients and AdamW moments (no fp32 master copy); fp32 losses")
     rows = out.setdefault("runs", [])
-    oom_ladder(PAPER_LADDER, lambda a: train_steps(args, a), rows, save)
+    oom_ladder(PAPER_LADDER, lambda a: train_steps(args, a), rows, save, cleanup=lambda: _free(args.device))
     for attempt in COMPARISONS:
         if clock.section_left() < (10 if args.smoke else 30):
             rows.append({**attempt, "skipped": f"{clock.section_left():.0f} s left in the section"})
@@ -483,10 +492,24 @@ def gpu_tests(args, clock: Clock, out: dict, save: Callable[[], None]) -> None:
         if timed_out:
             out["timed_out"] = "pytest ran past the section's time; its process group was killed"
     finally:
-        out["tests"] = junit_cases(junit)
+        # junit is written when pytest ends; a killed pytest leaves only its -v log lines
+        out["tests"] = junit_cases(junit) if junit.exists() else log_cases(log)
         out["measured"] = json.loads(report.read_text()) if report.exists() else {}
         if out.get("returncode") not in (0, 5):
             out["tail"] = tail(log, 30)
+
+
+def log_cases(log: Path) -> list[dict]:
+    """Per test, its outcome from pytest's ``-v`` lines (``path::test PASSED``), for a pytest that was
+    killed before it wrote its junit file; the test it was killed in is not listed."""
+    import re
+
+    outcomes = {"PASSED": "passed", "FAILED": "failed", "ERROR": "error", "SKIPPED": "skipped", "XFAIL": "skipped"}
+    tests = []
+    text = log.read_text(errors="replace") if log.exists() else ""
+    for m in re.finditer(r"^\S+::(\w+) (PASSED|FAILED|ERROR|SKIPPED|XFAIL)", text, re.M):
+        tests.append({"test": m.group(1), "outcome": outcomes[m.group(2)], "seconds": 0.0, "from": "log"})
+    return tests
 
 
 def junit_cases(junit: Path) -> list[dict]:

@@ -140,6 +140,9 @@ def check_full(case: dict, sections: list[str]) -> list[str]:
     env = r.get("environment", {})
     if env.get("bundle_missing"):
         p.append(f"bundle modules missing with the bundle carried: {env['bundle_missing']}")
+    lat = r.get("latency", {})
+    if "overhead_compiled" not in lat:  # the number the section exists for: both variants compiled
+        p.append(f"no compiled overhead ratio: {lat.get('compiled_skipped') or lat.get('variants')}")
     if r.get("training", {}).get("zero2_estimate_gib_one_gpu") is None:
         p.append("no ZeRO-2 estimate with deepspeed carried")
     return p
