@@ -87,15 +87,19 @@ def recorded_observations(policy, cfg, n: int = 32) -> tuple[list[dict], str]:
              "instruction": words[i % len(words)]} for i in range(n)], "synthetic frames"
 
 
-def collect(procs, results, timeout_s: float, poll_s: float = 0.5) -> list[dict]:
-    """One result per client process from ``results``, waiting at most ``timeout_s`` in all. A
-    client that exits without its result (it crashed, or was killed) fails the cell at once, naming
-    it and its exit code, instead of the wait running to its end; on any exit from here the clients
-    still running are terminated (a time-out, an error, the GPU check's section deadline)."""
+def collect(procs, results, timeout_s: float, poll_s: float = 0.5, start: bool = False) -> list[dict]:
+    """One result per client process from ``results``, waiting at most ``timeout_s`` in all
+    (``start``: the processes are started here first). A client that exits without its result (it
+    crashed, or was killed) fails the cell at once, naming it and its exit code, instead of the
+    wait running to its end; on any exit from here the clients still running are terminated (a
+    time-out, an error, the GPU check's section deadline)."""
     import queue
 
     out, deadline = [], time.monotonic() + timeout_s
     try:
+        if start:
+            for p in procs:
+                p.start()
         while len(out) < len(procs):
             try:
                 out.append(results.get(timeout=poll_s))
@@ -112,6 +116,8 @@ def collect(procs, results, timeout_s: float, poll_s: float = 0.5) -> list[dict]
         return out
     finally:
         for p in procs:
+            if p.pid is None:  # never started
+                continue
             p.join(timeout=0 if len(out) < len(procs) else 30)
             if p.is_alive():
                 p.terminate()
@@ -122,17 +128,27 @@ def collect(procs, results, timeout_s: float, poll_s: float = 0.5) -> list[dict]
 
 def measure(server, observations, clients: int, seconds: float, client=None) -> dict:
     """``clients`` stand-in client processes (``client``: the function each runs, default
-    serving_client.run_client) against ``server`` for ``seconds``."""
+    serving_client.run_client) against ``server`` for ``seconds``. The observations reach the
+    clients as a file (a 4B model's 32 two-view frames are ~10 MB: as process arguments each start
+    would block until that child had imported everything and read them, one client after another);
+    the clients are daemons, started inside the try, so whatever stops this (an error, a time-out,
+    the GPU check's deadline) leaves none behind."""
+    import pickle
+    import tempfile
+
     from serving_client import run_client
 
     ctx = mp.get_context("spawn")
     barrier, results = ctx.Barrier(clients), ctx.Queue()
-    procs = [ctx.Process(target=client or run_client, args=(server.url, observations, seconds, c, barrier, results))
-             for c in range(clients)]
-    for p in procs:
-        p.start()
-    # the clients' start (spawn, ~1-2 s each on 2 cores), the run, then a margin for the last replies
-    out = collect(procs, results, timeout_s=seconds + 60 + 5 * clients)
+    procs = []
+    with tempfile.TemporaryDirectory(prefix="bench-serving-") as tmp:
+        obs_path = os.path.join(tmp, "observations.pkl")
+        with open(obs_path, "wb") as fh:
+            pickle.dump(observations, fh, protocol=pickle.HIGHEST_PROTOCOL)
+        procs = [ctx.Process(target=client or run_client, args=(server.url, obs_path, seconds, c, barrier, results),
+                             daemon=True) for c in range(clients)]
+        # the clients' start (spawn), the run, then a margin for the last replies
+        out = collect(procs, results, timeout_s=seconds + 60 + 5 * clients, start=True)
     lat = [x for r in out for x in r["latency_ms"]]
     sizes = [x for r in out for x in r["batch_size"]]
     waits = [x for r in out for x in r["queue_ms"]]
@@ -143,15 +159,15 @@ def measure(server, observations, clients: int, seconds: float, client=None) -> 
 
 
 def stand_in_clients(policy, cfg, workers: list[int], seconds: float, rows: list | None = None,
-                     on_row=None) -> tuple[list[dict], str]:
+                     on_row=None, modes: tuple[str, ...] | None = None) -> tuple[list[dict], str]:
     """Part 1's rows, appended to ``rows`` (a new list by default) as each cell ends, ``on_row(row)``
-    called after each (the GPU check saves its JSON there)."""
+    called after each (the GPU check saves its JSON there); ``modes``: a subset of MODES."""
     from affordvla.inference.server import PolicyServer
 
     observations, source = recorded_observations(policy, cfg)
     rows = [] if rows is None else rows
     for w_i, w in enumerate(workers):
-        order = list(MODES)
+        order = list(modes or MODES)
         order = order[w_i % len(order):] + order[: w_i % len(order)]  # rotate which mode goes first
         for mode in order:
             server = PolicyServer(policy, cfg, port=0, **MODES[mode]).start()

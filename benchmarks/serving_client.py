@@ -10,6 +10,11 @@ import time
 def run_client(url: str, observations: list, seconds: float, seed: int, barrier, results) -> None:
     from affordvla_client import PolicyClient
 
+    if isinstance(observations, str):  # a pickle file written by bench_serving.measure
+        import pickle
+
+        with open(observations, "rb") as fh:
+            observations = pickle.load(fh)
     latencies, waits, sizes = [], [], []
     with PolicyClient(url, timeout=120) as client:
         barrier.wait(timeout=120)  # a sibling that died before the start breaks the barrier: no hang

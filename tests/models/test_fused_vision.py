@@ -75,6 +75,41 @@ def _pixels(bb, images):
     return patchify(preprocess_images(images.flatten(0, 1), bb.vision), bb.vision)
 
 
+def test_images_known_equal_on_the_host_read_nothing_back_from_the_device():
+    """The backbone says its images are of one size (equal_size_images), so the fused attention
+    does not check cu_seqlens: on a GPU that check is a device read per layer, and compiled, a
+    graph break per vision block. Dynamo's trace of one block shows it: no break when told, a
+    break when not."""
+    from affordvla.models.fused_vision import equal_size_images
+
+    _, fused = _backbones()
+    images = torch.zeros(2, 2, 3, 64, 96, dtype=torch.uint8)
+    pixels, grid = _pixels(fused, images)
+    visual = fused.visual
+    with torch.no_grad():
+        reference = visual(pixels, grid_thw=grid).last_hidden_state
+        with equal_size_images(visual, 4):
+            told = visual(pixels, grid_thw=grid).last_hidden_state
+        assert visual._affordvla_fused_state.equal_images is None  # reset on leaving the block
+    torch.testing.assert_close(told, reference, rtol=0, atol=0)
+
+    attn = visual.blocks[0].attn
+    n = pixels.shape[0]
+    hidden = torch.randn(n, attn.qkv.in_features)
+    cu = torch.tensor([0, n // 4, n // 2, 3 * n // 4, n], dtype=torch.int32)
+    head_dim = attn.qkv.out_features // 3 // attn.num_heads
+    pos = (torch.ones(n, head_dim), torch.zeros(n, head_dim))
+
+    def breaks() -> int:
+        torch._dynamo.reset()
+        return torch._dynamo.explain(attn)(hidden, cu, position_embeddings=pos).graph_break_count
+
+    assert breaks() >= 1  # not told: the data-dependent check
+    with equal_size_images(visual, 4):
+        assert breaks() == 0
+    torch._dynamo.reset()
+
+
 def test_unequal_images_fall_back_to_transformers():
     stock, fused = _backbones()
     # two packed images of different sizes: the split path must be used, with the same result

@@ -18,7 +18,7 @@ rows done. ``OUT/gpu_check.md`` is the same as a table.
    with CUDA events, the no-affordance baseline and the full method; eager for both, then
    ``torch.compile``d for both or for neither (one decision, taken before either compiles), and the
    affordance overhead eager and compiled. Compilation is regional (each decoder layer, vision block,
-   the DiT and the affordance head: identical layers share one compiled graph).
+   the DiT and the affordance head: identical layers share one compiled graph), static shapes.
 3. ``training``: the paper's setting first: full fine-tune with gradient checkpointing at batch 16
    (bf16 weights, AdamW; one step = forward + backward + clip + step), its samples/s and peak
    memory (allocated, reserved, and the device's used memory as the driver counts it); on out of
@@ -27,9 +27,9 @@ rows done. ``OUT/gpu_check.md`` is the same as a table.
    only stage 1. ZeRO-2's one-GPU memory estimate from the dry run last (it needs deepspeed).
 4. ``gpu_tests``: ``pytest -m gpu tests/gpu`` in its own process group (a time-out kills pytest and
    the ``affordvla.fit`` children it started); per test its outcome and what it measured.
-5. ``serving``: benchmarks/bench_serving.py's stand-in clients against the full 4B policy: 1, 2, 4,
-   8 clients, serialised vs batched, seconds per cell sized to the time left; a client that dies
-   fails the cell at once.
+5. ``serving``: benchmarks/bench_serving.py's stand-in clients against the full 4B policy,
+   serialised vs batched: 1, 2, 4, 8 clients, or 1, 4, 8 or 1, 8 when fewer cells of at least 3 s
+   fit the time left; a client that dies fails the cell at once.
 
 ``--smoke`` runs every section on the CPU at the tiny scale (``make gpu-rehearsal`` runs it under
 the lent machine's package versions; the test suite under the main venv's). Sections whose modules
@@ -73,7 +73,7 @@ import torch  # noqa: E402
 SECTIONS = ("environment", "latency", "training", "gpu_tests", "serving")
 #: planned seconds per section on an H100 (estimates: no session has had a GPU yet; the smoke
 #: rehearsal measures the CPU side). With SETUP_S the plan is PLANNED_TOTAL_S, under 8 minutes.
-PLAN_S = {"environment": 10, "latency": 180, "training": 110, "gpu_tests": 80, "serving": 45}
+PLAN_S = {"environment": 10, "latency": 170, "training": 105, "gpu_tests": 90, "serving": 55}
 #: installing the bundle into a temporary target and starting the interpreter (gpu_check.sh)
 SETUP_S = 25
 PLANNED_TOTAL_S = SETUP_S + sum(PLAN_S.values())
@@ -165,21 +165,21 @@ def bundle_hint() -> str:
 
 # ----------------------------------------------------------------------------- environment
 def environment(args, clock: Clock, out: dict, save: Callable[[], None]) -> None:
-    import lightning
-    import transformers
+    from importlib import metadata
 
-    out.update(python=platform.python_version(), torch=torch.__version__, transformers=transformers.__version__,
-               lightning=lightning.__version__, host=platform.node(), cuda_available=torch.cuda.is_available())
+    def version(dist: str) -> str:
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            return "-"
+
+    # versions from the installed metadata, not by importing (deepspeed's import alone takes seconds)
+    out.update(python=platform.python_version(), torch=torch.__version__, transformers=version("transformers"),
+               lightning=version("lightning"), deepspeed=version("deepspeed"), hydra=version("hydra-core"),
+               host=platform.node(), cuda_available=torch.cuda.is_available())
     out["bundle_missing"] = missing_modules(BUNDLE_MODULES)
     if os.environ.get("AFFORDVLA_BUNDLE_ERROR"):
         out["bundle_error"] = os.environ["AFFORDVLA_BUNDLE_ERROR"]
-    if "deepspeed" not in out["bundle_missing"]:
-        try:
-            import deepspeed
-
-            out["deepspeed"] = deepspeed.__version__
-        except Exception as exc:  # noqa: BLE001 - recorded: only the ZeRO-2 test and estimate need it
-            out["deepspeed"] = f"not importable: {type(exc).__name__}: {exc}"[:300]
     if torch.cuda.is_available():
         props = torch.cuda.get_device_properties(0)
         out.update(gpu=props.name, gpu_memory_gib=round(props.total_memory / 2**30, 1), cuda=torch.version.cuda,
@@ -272,6 +272,15 @@ def compile_decision(left_s: float, first_compile_s: float | None, smoke: bool, 
 
 
 def latency(args, clock: Clock, out: dict, save: Callable[[], None]) -> None:
+    try:
+        _latency(args, clock, out, save)
+    finally:
+        # dynamo's caches sit on code objects shared by every layer of the class and can keep the
+        # compiled 4B models (~10 GB each) alive into the training section
+        torch._dynamo.reset()
+
+
+def _latency(args, clock: Clock, out: dict, save: Callable[[], None]) -> None:
     from affordvla.training.compile import compile_parts
 
     dtype = torch.float32 if args.smoke else torch.bfloat16
@@ -537,17 +546,21 @@ def serving(args, clock: Clock, out: dict, save: Callable[[], None]) -> None:
     cfg = compose(args, "full")
     policy = build(args, cfg, torch.float32 if args.smoke else torch.bfloat16).eval()
     out["build_s"] = round(time.perf_counter() - t0, 1)
-    workers = [1, 2] if args.smoke else [1, 2, 4, 8]
-    cells = len(workers) * len(MODES)
+    # on CUDA the default batched mode is batch_invariant=false, the same as batched_any_length
+    modes = tuple(MODES) if args.device == "cpu" else ("serialised", "batched")
     overhead = 4.0  # per cell: the server's start and the clients' spawn and warm-up
-    seconds = min(1.0 if args.smoke else 8.0, (clock.section_left() - 5) / cells - overhead)
+    for workers in ([[1, 2]] if args.smoke else [[1, 2, 4, 8], [1, 4, 8], [1, 8]]):
+        cells = len(workers) * len(modes)
+        seconds = min(1.0 if args.smoke else 8.0, (clock.section_left() - 5) / cells - overhead)
+        if seconds >= (0.5 if args.smoke else 3.0):
+            break
     if seconds < 0.5:
         out["skipped"] = f"{clock.section_left():.0f} s left in the section for {cells} cells"
         return
     out.update(seconds_per_cell=seconds, rows=[])
     try:
         _, out["observations"] = stand_in_clients(policy, cfg, workers, seconds, rows=out["rows"],
-                                                  on_row=lambda r: save())
+                                                  on_row=lambda r: save(), modes=modes)
     finally:
         policy = None
         _free(args.device)
@@ -654,6 +667,8 @@ def run_sections(args, sections: list[str], plan: dict[str, float], budget_s: fl
         t0 = time.perf_counter()
         clock.section_end = t0 + allowed
         missing = missing_modules(NEEDS.get(name, ()))
+        if args.device.startswith("cuda"):  # what an earlier section left allocated
+            out["allocated_at_start_gib"] = round(torch.cuda.memory_allocated() / 2**30, 2)
         print(f"[gpu_check] {name} ({allowed:.0f} s allowed, {clock.left():.0f} s left)", flush=True)
         try:
             if missing:
@@ -685,8 +700,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", nargs="+", choices=SECTIONS, default=list(SECTIONS))
     ap.add_argument("--no-compile", dest="compile", action="store_false", help="skip the torch.compile latency")
     ap.add_argument("--compile-mode", default="default", choices=("default", "reduce-overhead", "max-autotune-no-cudagraphs"))
-    ap.add_argument("--compile-dynamic", default=None, type=lambda v: {"true": True, "false": False, "none": None}[v.lower()],
-                    help="torch.compile's dynamic= (none: static first, dynamic on a new shape; true: dynamic from the start)")
+    ap.add_argument("--compile-dynamic", default=False, type=lambda v: {"true": True, "false": False, "none": None}[v.lower()],
+                    help="torch.compile's dynamic= (false, the default: static graphs for both variants, so their "
+                         "compiled times compare like with like; none: dynamic on a second shape; true: dynamic)")
     args = ap.parse_args(argv)
     if args.smoke:
         args.device = "cpu"
@@ -694,9 +710,7 @@ def main(argv: list[str] | None = None) -> int:
         print("gpu_check: no CUDA device; run --smoke on a CPU machine", file=sys.stderr)
         return 2
     else:
-        args.device = "cuda"
-        torch.backends.cuda.matmul.allow_tf32 = True
-        torch.backends.cudnn.allow_tf32 = True
+        args.device = "cuda"  # (no TF32 switch: the policies run in bf16)
     plan = SMOKE_PLAN_S if args.smoke else PLAN_S
     sections = [s for s in SECTIONS if s in args.only]
     budget_s = args.budget_s if args.budget_s is not None else sum(plan[s] for s in sections)

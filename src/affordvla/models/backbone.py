@@ -26,6 +26,7 @@ import torch
 from torch import nn
 from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration, PreTrainedTokenizerBase
 
+from affordvla.models.fused_vision import equal_size_images
 from affordvla.models.tokenizer import (
     AFF_TOKEN,
     IM_END,
@@ -272,14 +273,15 @@ class Qwen3VLBackbone(nn.Module):
         # One pass: the model runs the vision encoder itself and returns its pre-merger output.
         # With inputs_embeds, transformers finds the image slots by matching the <|image_pad|>
         # embedding row and checks that their count equals the number of image features.
-        out = self.model.model(
-            inputs_embeds=embeds,
-            attention_mask=attention_mask,
-            position_ids=position_ids,
-            pixel_values=pixel_values,
-            image_grid_thw=grid_thw,
-            use_cache=False,
-        )
+        with equal_size_images(self.visual, b * v):  # one resolution per batch: no device read per layer
+            out = self.model.model(
+                inputs_embeds=embeds,
+                attention_mask=attention_mask,
+                position_ids=position_ids,
+                pixel_values=pixel_values,
+                image_grid_thw=grid_thw,
+                use_cache=False,
+            )
         hidden = out.last_hidden_state
         gh, gw = self.vision.grid
         captured, self._captured = self._captured, None

@@ -20,6 +20,7 @@ the unequal-length case (or FlashAttention, already fused) falls back to transfo
 
 from __future__ import annotations
 
+import contextlib
 import types
 
 import torch
@@ -31,9 +32,37 @@ from transformers.models.qwen3_vl.modeling_qwen3_vl import (
     apply_rotary_pos_emb_vision,
 )
 
-__all__ = ["fuse_vision_encoder", "is_fused"]
+__all__ = ["fuse_vision_encoder", "is_fused", "equal_size_images"]
 
 _FUSED_ATTR = "_affordvla_fused"
+_STATE_ATTR = "_affordvla_fused_state"
+
+
+class _FusedState:
+    """What the caller knows on the host about the next forward's images, shared by every fused
+    attention of one encoder: ``equal_images`` = that many images, all of one size (``None``:
+    unknown, so each layer checks ``cu_seqlens``, which on a GPU is a device read and, compiled,
+    a graph break per block)."""
+
+    def __init__(self) -> None:
+        self.equal_images: int | None = None
+
+
+@contextlib.contextmanager
+def equal_size_images(visual: nn.Module, count: int):
+    """Within the block, the fused attentions of ``visual`` take it as known that the packed
+    sequence holds ``count`` images of one size (the backbone's batches always do: one
+    resolution per batch), so they read nothing back from the device. A no-op on an unfused
+    encoder; a forward with another number of images still checks."""
+    state = getattr(visual, _STATE_ATTR, None)
+    if state is None:
+        yield
+        return
+    old, state.equal_images = state.equal_images, int(count)
+    try:
+        yield
+    finally:
+        state.equal_images = old
 
 
 def _patch_embed_forward(self, hidden_states: torch.Tensor) -> torch.Tensor:
@@ -47,12 +76,14 @@ def _make_attention_forward(original):
         impl = getattr(self.config, "_attn_implementation", "sdpa")
         n = hidden_states.shape[0]
         lengths = cu_seqlens[1:] - cu_seqlens[:-1]
+        m = lengths.numel()  # a shape: known on the host
         # The batched path is taken only for SDPA (or eager, which is the same maths) and images of
-        # one size; the length check reads cu_seqlens, which the vision tower builds on the host's
-        # side of the grid (a tiny tensor), once per layer.
-        if impl not in ("sdpa", "eager") or lengths.numel() < 2 or bool((lengths != lengths[0]).any()):
+        # one size. cu_seqlens lives where grid_thw does (the GPU, for the backbone's batches), so
+        # checking it is a device read per layer; the backbone says so on the host instead
+        # (equal_size_images), and only a caller that did not say is checked.
+        known = getattr(self, _STATE_ATTR).equal_images == m
+        if impl not in ("sdpa", "eager") or m < 2 or (not known and bool((lengths != lengths[0]).any())):
             return original(hidden_states, cu_seqlens, position_embeddings=position_embeddings, max_seqlen=max_seqlen, **kwargs)
-        m = lengths.numel()
         per = n // m
         q, k, v = self.qkv(hidden_states).reshape(n, 3, self.num_heads, -1).permute(1, 0, 2, 3).unbind(0)
         cos, sin = position_embeddings
@@ -72,10 +103,13 @@ def fuse_vision_encoder(visual: nn.Module) -> int:
     """Swap the fused forwards into every vision attention and the patch embedding of ``visual``
     (a ``Qwen3VLVisionModel``). Idempotent; returns the number of modules changed."""
     changed = 0
+    state = getattr(visual, _STATE_ATTR, None) or _FusedState()
+    setattr(visual, _STATE_ATTR, state)
     for module in visual.modules():
         if getattr(module, _FUSED_ATTR, False):
             continue
         if isinstance(module, Qwen3VLVisionAttention):
+            setattr(module, _STATE_ATTR, state)
             module.forward = types.MethodType(_make_attention_forward(module.forward), module)
         elif isinstance(module, Qwen3VLVisionPatchEmbed):
             proj = module.proj
