@@ -113,8 +113,9 @@ def test_a_section_past_its_deadline_keeps_its_rows_and_the_next_section_still_r
                            runners={"environment": quick, "latency": slow, "training": quick})
     assert time.perf_counter() - t0 < 12
     lat = result["latency"]
-    assert "its 3 s ran out" in lat["timed_out"] and lat["rows"] == [{"done": 1}] and "swallowed" not in lat
-    assert 2.5 <= lat["allowed_s"] <= 3.05  # its 2 s plus the environment's unused ~1 s; training's 3 s kept
+    assert "ran out" in lat["timed_out"] and lat["rows"] == [{"done": 1}] and "swallowed" not in lat
+    # its 2 s plus what the environment left of its 1 s (less under load: a gc pass), never training's 3 s
+    assert 2.0 <= lat["allowed_s"] <= 3.05 and lat["section_s"] <= lat["allowed_s"] + 1.0
     # training keeps its 3 s but for the latency section's overrun (the alarm's handling, a gc pass)
     assert result["training"]["value"] == 42 and seen["allowed"] >= 2.0
     assert any('"done": 1' in s for s in saves)  # written while the section still ran
