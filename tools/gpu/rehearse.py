@@ -13,9 +13,11 @@ runs ``bash tools/gpu/gpu_check.sh`` with an empty ``$OUT``. This script does th
    clean environment and an empty ``$OUT``;
 3. checks what comes back: every section present and done, the JSON strict, the wall time
    (set-up included) under the smoke budget, and the GPU plan under 8 minutes;
-4. rehearses the two ways a call loses sections: the bundle not carried (only ``environment``
-   runs; every other section says what to carry; still a JSON) and a bundle without deepspeed
-   (the install goes on, the ZeRO-2 estimate says why it is missing, the rest runs).
+4. rehearses the ways a call loses sections: the bundle not carried (only ``environment`` runs;
+   every other section says what to carry; still a JSON), a bundle without deepspeed (the install
+   goes on, the ZeRO-2 estimate says why it is missing, the rest runs), and a budget far under the
+   plan (``cut_off``: the eager latency of both variants still comes back, every later section
+   says why it did not run, the call ends on time).
 
 Writes ``--out`` (default ``benchmarks/results/gpu-rehearsal``): ``rehearsal.json`` (per case: the
 return code, wall time, per-section seconds and status) and each case's ``gpu-check`` folder.
@@ -39,6 +41,8 @@ sys.path.insert(0, str(ROOT / "tools" / "gpu"))
 CARRY_LIMIT = 64 * 2**20
 #: set-up (the bundle's install, the interpreter's start) in the smoke call on 2 cores
 SMOKE_SETUP_S = 60
+#: the cut_off case's budget: far under the plan
+CUT_OFF_BUDGET_S = 45
 
 
 def tree_files(root: Path) -> list[str]:
@@ -181,14 +185,34 @@ def check_no_deepspeed(case: dict) -> list[str]:
     return p
 
 
+def check_cut_off(case: dict) -> list[str]:
+    """A budget far under the plan, as when the device call starts late: what comes back must still
+    be a strict JSON with the most important numbers first (the eager latency of both variants)."""
+    p = list(case.get("problems", []))
+    r = case.get("result")
+    if r is None:
+        return p
+    if case["returncode"] == 0:
+        p.append("exit status 0 although sections were cut off")
+    lat = r.get("latency", {})
+    if not {"baseline", "full"} <= set(lat.get("variants", {})) or "overhead_eager" not in lat:
+        p.append(f"the cut-off run lost the eager latency of both variants: {lat}")
+    later = [s for s in r.get("sections", []) if s not in ("environment", "latency")]
+    if not later or any(case["sections"][s]["status"] == "missing" for s in later):
+        p.append("a later section is missing from the JSON instead of saying why it did not run")
+    if case["call_wall_s"] > CUT_OFF_BUDGET_S + SMOKE_SETUP_S + 15:
+        p.append(f"the cut-off call took {case['call_wall_s']} s for a {CUT_OFF_BUDGET_S} s budget")
+    return p
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--python", type=Path, default=ROOT / ".venv-compat" / "bin" / "python",
                     help="the lent machine's stack here (tools/gpu/build_compat_venv.sh builds .venv-compat)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "gpu-rehearsal")
-    ap.add_argument("--cases", nargs="+", default=["full", "no_bundle", "no_deepspeed"],
-                    choices=["full", "no_bundle", "no_deepspeed"])
+    ap.add_argument("--cases", nargs="+", default=["full", "no_bundle", "no_deepspeed", "cut_off"],
+                    choices=["full", "no_bundle", "no_deepspeed", "cut_off"])
     args = ap.parse_args(argv)
     python = args.python if args.python.is_absolute() else (Path.cwd() / args.python)
     if not python.exists():
@@ -206,7 +230,8 @@ def main(argv=None) -> int:
         plan = {"full": ([".gpu-wheels"], ["--smoke"], (), check_full),
                 "no_bundle": ([], ["--smoke"], (), check_no_bundle),
                 "no_deepspeed": ([".gpu-wheels"], ["--smoke", "--only", "environment", "training"], ("deepspeed",),
-                                 check_no_deepspeed)}
+                                 check_no_deepspeed),
+                "cut_off": ([".gpu-wheels"], ["--smoke", "--budget-s", str(CUT_OFF_BUDGET_S)], (), check_cut_off)}
         for name in args.cases:
             carry, cargs, drop, check = plan[name]
             print(f"[rehearse] {name}: bash tools/gpu/gpu_check.sh {' '.join(cargs)} (carry {carry or 'nothing'}"
