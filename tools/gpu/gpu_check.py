@@ -286,6 +286,7 @@ def _latency(args, clock: Clock, out: dict, save: Callable[[], None]) -> None:
     dtype = torch.float32 if args.smoke else torch.bfloat16
     reps, warm = (3, 1) if args.smoke else (20, 3)
     out.update(dtype=str(dtype).replace("torch.", ""), compile_mode=args.compile_mode, compile_order=list(COMPILE_ORDER),
+               compile_wanted=bool(args.compile),
                setting=("2 views at data.image_size, 8-step chunk, 4 Euler steps, B=1, CUDA events" if not args.smoke
                         else "smoke: tiny scale on CPU"))
     rows = out.setdefault("variants", {})
@@ -584,6 +585,12 @@ def write_json(path: Path, result: dict) -> None:
     atomic_write_text(path, json.dumps(_finite(result), indent=1, default=str, allow_nan=False), fsync=False)
 
 
+def not_compiled(section: dict, wanted: bool) -> bool:
+    """The latency section ran, but its compiled numbers (what it exists for) did not: the run is
+    not clean (exit 1), though every eager number stands."""
+    return bool(wanted and section.get("compiled_skipped"))
+
+
 def _status(r: dict) -> str:
     return r.get("error") or r.get("skipped") or ""
 
@@ -598,7 +605,8 @@ def markdown(result: dict) -> str:
     for name in result.get("sections", []):
         s = result.get(name, {})
         status = ("timed out" if "timed_out" in s else "failed" if "error" in s else
-                  "skipped" if "skipped" in s else "done" if s else "not reached")
+                  "skipped" if "skipped" in s else "done, not compiled" if not_compiled(s, s.get("compile_wanted"))
+                  else "done" if s else "not reached")
         lines.append(f"| {name} | {result['plan_s'].get(name, '-')} | {s.get('allowed_s', '-')} | "
                      f"{s.get('section_s', '-')} | {status} |")
     lines.append("")
@@ -728,7 +736,8 @@ def main(argv: list[str] | None = None) -> int:
     md = markdown(result)
     atomic_write_text(out / "gpu_check.md", md, fsync=False)
     print(md, flush=True)
-    bad = [k for k in sections if "error" in result[k] or "timed_out" in result[k] or "skipped" in result[k]]
+    bad = [k for k in sections if "error" in result[k] or "timed_out" in result[k] or "skipped" in result[k]
+           or not_compiled(result[k], args.compile)]
     # a module of the bundle missing (deepspeed: the ZeRO-2 test and estimate skipped) is not a clean run either
     return 1 if bad or result.get("environment", {}).get("bundle_missing") else 0
 

@@ -192,8 +192,10 @@ def check_cut_off(case: dict) -> list[str]:
     r = case.get("result")
     if r is None:
         return p
-    if case["returncode"] == 0:
-        p.append("exit status 0 although sections were cut off")
+    if case["returncode"] == 0:  # 45 s never fit the compile: the latency section is not done in full
+        p.append("exit status 0 although the compiled latency was cut off")
+    if "compiled_skipped" not in r.get("latency", {}):
+        p.append("the cut-off latency section does not say why it did not compile")
     lat = r.get("latency", {})
     if not {"baseline", "full"} <= set(lat.get("variants", {})) or "overhead_eager" not in lat:
         p.append(f"the cut-off run lost the eager latency of both variants: {lat}")
