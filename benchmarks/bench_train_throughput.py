@@ -64,6 +64,16 @@ VARIANTS = {
                      "optim.foreach=null"],
     "compiled": ["data.cache=memory", "backbone.fused_vision=true", "optim.foreach=true",
                  "trainer.compile=[action_head,language_model]"],
+    # + the vision blocks (no graph break per block since the backbone says its images are of one
+    # size: affordvla.models.fused_vision.equal_size_images), then + the affordance head
+    "compiled_vision": ["data.cache=memory", "backbone.fused_vision=true", "optim.foreach=true",
+                        "trainer.compile=[action_head,language_model,vision]"],
+    "compiled_all": ["data.cache=memory", "backbone.fused_vision=true", "optim.foreach=true",
+                     "trainer.compile=[action_head,language_model,vision,affordance_head]"],
+    # the demo's compiled step under bf16 autocast (Lightning's bf16-mixed on CPU: AMX/AVX512-BF16)
+    "bf16": ["data.cache=memory", "backbone.fused_vision=true", "optim.foreach=true",
+             "trainer.compile=[action_head,language_model]", "trainer.precision=bf16-mixed"],
+    "bf16_eager": ["data.cache=memory", "backbone.fused_vision=true", *_EAGER, "trainer.precision=bf16-mixed"],
 }
 #: the variants a plain run measures (all: --variants before cache fused after foreach compile_head compiled)
 DEFAULT_VARIANTS = ["before", "after", "foreach", "compile_head", "compiled"]
@@ -95,6 +105,8 @@ class Variant:
         self.it = iter(self.loader)
         self.batch_size = cfg.data.batch_size
         self.times: list[float] = []
+        # trainer.precision=bf16-mixed: the forward under CPU bf16 autocast, as Lightning runs it
+        self.autocast = str(cfg.trainer.precision).startswith("bf16-mixed")
 
     def next_batch(self):
         try:
@@ -107,8 +119,10 @@ class Variant:
         t0 = time.perf_counter()
         batch = self.next_batch() if batch is None else batch
         self.opt.zero_grad(set_to_none=True)
-        out = self.policy(batch, pool_with=self.stage.pool_with)
-        joint_loss(out, self.stage).backward()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.autocast):
+            out = self.policy(batch, pool_with=self.stage.pool_with)
+            loss = joint_loss(out, self.stage)
+        loss.backward()
         if self.clip:
             torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.clip)
         self.opt.step()

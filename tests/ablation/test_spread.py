@@ -91,3 +91,48 @@ def test_probe_prints_the_first_step_to_every_digit_and_repeats_it():
         outs.append(json.loads(line[len("KERNEL_PROBE "):]))
     assert outs[0]["loss"] == outs[1]["loss"] and outs[0]["grad_norm"] == outs[1]["grad_norm"]
     assert float(outs[0]["loss"]) > 0 and len(outs[0]["loss"]) > 8
+
+
+def test_rescore_repeats_the_callbacks_evaluation_with_only_the_given_keys_changed(tmp_path):
+    """The re-scoring command composes to the callback's own evaluate config, key by key, except the
+    rescore keys, the output folder and videos; keys that would change the episodes are refused."""
+    from affordvla.evaluation.runner import compose_eval_config
+    from omegaconf import OmegaConf
+
+    original = compose_eval_config(["checkpoint=/x/step_2000.ckpt", "trials=50", "workers=2", f"out={tmp_path / 'a'}",
+                                    "protocol.execute_steps=4"])
+    result = {"config": OmegaConf.to_container(original, resolve=True)}
+    args = spread.rescore_args(result, ["noise_scale=0.5"])
+    again = OmegaConf.to_container(compose_eval_config([*args, f"out={tmp_path / 'b'}"]), resolve=True)
+    before = dict(result["config"])
+    changed = {k for k in before if before[k] != again[k]}
+    assert changed == {"noise_scale", "out", "videos"}, changed
+    assert again["noise_scale"] == 0.5 and again["protocol"]["execute_steps"] == 4 and again["seed"] == before["seed"]
+    assert spread.rescore_tag(["noise_scale=0.5", "num_steps=8"]) == "noise_scale-0.5_num_steps-8"
+    with pytest.raises(ConfigError, match="sets seed: .* stay the training callback's"):
+        spread.parse_args(["rescore=[seed=5]"])
+    with pytest.raises(ConfigError, match="not key=value"):
+        spread.parse_args(["rescore=[noise_scale]"])
+
+
+def test_collect_reports_the_rescored_evaluation(tmp_path):
+    """With rescore keys a run's success comes from its re-scoring, and a run without one fails by name."""
+    run = spread.Run("default", 0, tmp_path / "default" / "seed0")
+    d = run.run_dir
+    (d / "checkpoints").mkdir(parents=True)
+    (d / "checkpoints" / "last.ckpt").write_bytes(b"x")
+    (d / "metrics.json").write_text(json.dumps({"val/action_mse": 0.005}))
+    cb = d / "sim_eval" / "step_10"
+    cb.mkdir(parents=True)
+    (cb / "results.json").write_text(json.dumps({"sim": "pick_cube", "episodes": 4, "successes": 1, "trials": 4,
+                                                 "config": {"sim": "pick_cube"}}))
+    (d / "sim_eval" / "results.jsonl").write_text(json.dumps({"status": "ok", "step": 10, "out": str(cb)}) + "\n")
+    assert spread.collect(run, "pick_cube", 4).successes == 1
+    missing = spread.collect(spread.Run("default", 0, d), "pick_cube", 4, ["noise_scale=0.5"])
+    assert missing.status == "failed" and "no re-scored pick_cube result" in missing.reason
+    out = spread.rescore_dir_of(run, ["noise_scale=0.5"])
+    out.mkdir(parents=True)
+    (out / "results.json").write_text(json.dumps({"sim": "pick_cube", "episodes": 4, "successes": 3, "trials": 4,
+                                                  "wall_s": 12.5}))
+    got = spread.collect(spread.Run("default", 0, d), "pick_cube", 4, ["noise_scale=0.5"])
+    assert (got.status, got.successes, got.phases.get("sim_eval")) == ("ok", 3, 12.5)

@@ -72,6 +72,8 @@ def test_summary_reports_failure_outcomes_and_grasp_offsets():
     (["checkpoint=x", "sim=pick_cubes"], "sim='pick_cubes' is not a valid choice"),
     (["checkpoint=x", "spec.colour=red"], "unknown spec keys ['colour']"),
     (["checkpoint=x", "trials=0"], "trials=0"),
+    (["checkpoint=x", "noise_scale=1.5"], "noise_scale=1.5: must be in [0, 1]"),
+    (["checkpoint=x", "num_steps=0"], "num_steps=0"),
     (["checkpoint=x", "protocol.views.primary=sideview"], "cameras {'primary': 'sideview'}"),
     (["checkpoint=x", "protocol.max_step=3"], "max_step"),
     (["trials=3"], "checkpoint"),

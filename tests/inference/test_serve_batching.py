@@ -150,6 +150,8 @@ def test_batching_options_are_checked(tiny_checkpoint, capsys):
     assert "batch_window_ms=-1" in capsys.readouterr().err
     assert main([f"checkpoint={tiny_checkpoint}", "dtype=float16"]) == 2
     assert "bfloat16" in capsys.readouterr().err
+    assert main([f"checkpoint={tiny_checkpoint}", "noise_scale=1.5"]) == 2
+    assert "noise_scale=1.5" in capsys.readouterr().err
 
 
 def test_without_batch_invariance_every_length_batches_and_agrees_to_rounding(servers):

@@ -388,6 +388,43 @@ def test_sample_caches_the_condition_and_cross_kv_bit_for_bit():
     assert [k is not None for k in kv] == [True, False, True, False]
 
 
+def test_noise_scale_starts_the_flow_from_scaled_noise():
+    """``noise_scale`` s: x_0 = s * eps. The config's value is the default, a call's value wins, 0
+    integrates from the noise's mean, and values outside [0, 1] are refused by name."""
+    torch.manual_seed(0)
+    head = make_head()
+    perturb(head)
+    head.eval()
+    cond, cond_mask, state, _ = make_batch()
+    eps = torch.randn(B, H, D, generator=gen(7))
+
+    def euler(x0):
+        x = x0.clone()
+        with torch.no_grad():
+            for i in range(4):
+                x = x + 0.25 * head.velocity(x, torch.full((B,), i / 4), cond, cond_mask, state)
+        return x
+
+    half = head.sample(cond, cond_mask, state, noise=eps, noise_scale=0.5)
+    assert torch.allclose(half, euler(0.5 * eps), atol=1e-6)
+    assert not torch.allclose(half, head.sample(cond, cond_mask, state, noise=eps), atol=1e-3)
+    zero = head.sample(cond, cond_mask, state, noise=eps, noise_scale=0.0)
+    assert torch.allclose(zero, euler(torch.zeros_like(eps)), atol=1e-6)
+    # deterministic at 0: any draw gives the same chunk
+    assert torch.equal(zero, head.sample(cond, cond_mask, state, generator=gen(8), noise_scale=0.0))
+    # the config's noise_scale is the default
+    cold = make_head(noise_scale=0.5)
+    cold.load_state_dict(head.state_dict())
+    cold.eval()
+    assert torch.equal(cold.sample(cond, cond_mask, state, noise=eps), half)
+    assert torch.equal(cold.sample(cond, cond_mask, state, noise=eps, noise_scale=1.0),
+                       head.sample(cond, cond_mask, state, noise=eps))
+    with pytest.raises(ValueError, match="noise_scale=1.5: must be in"):
+        head.sample(cond, cond_mask, state, noise=eps, noise_scale=1.5)
+    with pytest.raises(Exception, match="action_head.noise_scale=-0.1: must be in"):
+        make_head(noise_scale=-0.1)
+
+
 def test_bf16_weights_train_and_sample_with_fp32_islands():
     """Under DeepSpeed bf16 / bf16-true every weight is bf16 while targets, state and time stay fp32:
     the head meets its weights in their dtype, the loss and the integrated chunk are fp32."""

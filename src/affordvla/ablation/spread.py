@@ -19,7 +19,11 @@ Run folders: ``<runs_dir>/<name>/<kernel>/seed<k>``; a finished one (``metrics.j
     <kernel's env> python -m affordvla.fit experiment=<experiment> seed=<k> run_dir=<dir> <overrides>
 
 with the experiment's own evaluation callback (the demo's: 50 held-out episodes of its sim at the
-end of training). Outputs: ``<runs_dir>/<name>/spread.md`` and ``spread.json`` (atomic writes),
+end of training). ``rescore=[key=value,...]`` (e.g. ``[noise_scale=0.5]``, with ``launch=never`` for
+runs already trained) evaluates every final checkpoint again, with the callback's own evaluation
+settings and episodes plus those ``affordvla.evaluate`` keys: the spread of an inference-only change
+without retraining, in ``spread_<keys>.md``/``.json``.
+Outputs: ``<runs_dir>/<name>/spread.md`` and ``spread.json`` (atomic writes),
 copied to ``copy_to`` when set. Exit status: 0 every run trained and evaluated, 1 some failed,
 2 invalid arguments.
 """
@@ -39,7 +43,8 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
 from affordvla import cli
-from affordvla.ablation.ablate import LOG_TAIL_LINES, _metrics, _read_json, callback_result, failure_reason, Job
+from affordvla.ablation.ablate import (LOG_TAIL_LINES, Job, _metrics, _read_json, _sim_from_result, callback_result,
+                                       failure_reason)
 from affordvla.ablation.kernel_probe import KERNEL_SWITCHES
 from affordvla.errors import ConfigError
 from affordvla.utils.io import atomic_write_text
@@ -60,6 +65,8 @@ KERNELS: Dict[str, Dict[str, str]] = {
     "threads1_avx2": {"OMP_NUM_THREADS": "1", "ATEN_CPU_CAPABILITY": "avx2"},
 }
 LAUNCH = ("missing", "never", "all")
+#: evaluate keys a re-scoring keeps from the training callback's evaluation (the same episodes)
+RESCORE_FIXED = ("checkpoint", "sim", "task", "trials", "seed", "spec", "shard", "out", "overwrite", "merge")
 
 
 @dataclass
@@ -79,6 +86,10 @@ class SpreadConfig:
     parallel: int = cli.option(1, "runs trained at once (2 on 2 cores with the threads1* kernel paths: one thread each)")
     overrides: List[str] = cli.option(help="extra fit overrides for every run (also: every argument after --)",
                                       default_factory=list)
+    rescore: List[str] = cli.option(
+        help="evaluate keys, e.g. [noise_scale=0.5]: re-score every trained run's final checkpoint with its training "
+             "callback's own evaluation plus these keys (an inference-only change: no retraining); the table and "
+             "spread_<keys>.md/.json report those evaluations", default_factory=list)
     dry_run: bool = cli.option(False, "print the plan and the commands only")
     verbose: bool = cli.option(False, "stream the runs' output")
 
@@ -99,6 +110,13 @@ def parse_args(argv: Sequence[str]) -> SpreadConfig:
         key = o.split("=", 1)[0].lstrip("+~")
         if key in ("experiment", "seed", "run_dir"):
             raise ConfigError(f"overrides entry {o!r} sets {key}, which spread sets per run")
+    for o in cfg.rescore:
+        key = o.split("=", 1)[0]
+        if "=" not in o or not key:
+            raise ConfigError(f"rescore entry {o!r} is not key=value (an affordvla.evaluate key, e.g. noise_scale=0.5)")
+        if key.split(".")[0] in RESCORE_FIXED:
+            raise ConfigError(f"rescore entry {o!r} sets {key}: {', '.join(RESCORE_FIXED)} stay the training callback's, "
+                              "so that every run is re-scored on the same held-out episodes")
     # lazy: config.store imports Hydra (+80 ms), which `spread --help` (0.23 s) and a bad key answer without
     from affordvla.config.store import experiment_files
 
@@ -256,7 +274,7 @@ def train(cfg: SpreadConfig, run: Run, log=print) -> None:
         log(tail(log_path, LOG_TAIL_LINES))
 
 
-def collect(run: Run, sim: str, trials: int) -> Run:
+def collect(run: Run, sim: str, trials: int, rescore_keys: Sequence[str] = ()) -> Run:
     status = _read_json(run.run_dir / "spread.json") or {}
     if not run.job.finished:
         run.status = "failed" if status.get("reason") else "not run"
@@ -266,6 +284,13 @@ def collect(run: Run, sim: str, trials: int) -> Run:
     if got is None:
         run.status, run.reason = "failed", f"no {sim} result over {trials} episodes in {run.run_dir / 'sim_eval'}"
         return run
+    if rescore_keys:
+        path = rescore_dir_of(run, rescore_keys) / "results.json"
+        scored = _sim_from_result(_read_json(path), sim, trials)
+        if scored is None:
+            run.status, run.reason = "failed", f"no re-scored {sim} result over {trials} episodes in {path.parent}"
+            return run
+        got = (*scored, str(path))
     run.status, run.successes, run.episodes = "ok", got[0], got[1]
     res = _read_json(Path(got[2])) or {}
     oc = res.get("outcomes") or {}
@@ -278,7 +303,77 @@ def collect(run: Run, sim: str, trials: int) -> Run:
                       if isinstance(v, dict) and isinstance(v.get("seconds"), (int, float))}
     if not run.phases and status.get("wall_s"):
         run.phases = {"fit": float(status["wall_s"])}
+    if rescore_keys and isinstance(res.get("wall_s"), (int, float)):
+        run.phases["sim_eval"] = float(res["wall_s"])  # the re-scoring's evaluation, not the callback's
     return run
+
+
+# ============================================================================ re-scoring
+def rescore_tag(entries: Sequence[str]) -> str:
+    """A file-name-safe name of the re-scoring keys (``noise_scale=0.5`` -> ``noise_scale-0.5``)."""
+    return "_".join("".join(c if c.isalnum() or c in ".-_" else "-" for c in e.replace("=", "-")) for e in entries)
+
+
+def _yaml(v: Any) -> str:
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (list, tuple)):
+        return "[" + ",".join(_yaml(x) for x in v) + "]"
+    if isinstance(v, str):
+        return json.dumps(v) if not v or any(c in v for c in " ,[]{}:'\"#=") else v
+    return repr(v)
+
+
+def rescore_args(result: dict, extra: Sequence[str]) -> List[str]:
+    """``affordvla.evaluate`` arguments that repeat the evaluation of ``result`` (a results.json: its
+    resolved ``config``) on the same checkpoint and episodes, with ``extra`` (key=value) on top."""
+    keys = {e.split("=", 1)[0] for e in extra}
+    args: List[str] = []
+
+    def flat(key: str, value: Any) -> None:
+        if key in keys:
+            return
+        if isinstance(value, dict):
+            for k, v in value.items():
+                flat(f"{key}.{k}", v)
+        else:
+            args.append(f"{key}={_yaml(value)}")
+
+    for k, v in result["config"].items():
+        if k not in ("out", "overwrite", "videos", "shard"):
+            flat(k, v)
+    return [*args, "videos=0", *extra]
+
+
+def rescore_dir_of(run: Run, keys: Sequence[str]) -> Path:
+    return run.run_dir / "rescore" / rescore_tag(keys)
+
+
+def rescore_dir(cfg: SpreadConfig, run: Run) -> Path:
+    return rescore_dir_of(run, cfg.rescore)
+
+
+def rescore(cfg: SpreadConfig, run: Run, sim: str, trials: int, log=print) -> None:
+    """Evaluate ``run``'s final checkpoint again: its callback's evaluation plus ``cfg.rescore``,
+    under the run's kernel path (as the callback ran inside the training's environment)."""
+    got = callback_result(run.job, sim, trials)
+    out = rescore_dir(cfg, run)
+    if got is None or (cfg.launch != "all" and _sim_from_result(_read_json(out / "results.json"), sim, trials)):
+        return
+    res = _read_json(Path(got[2])) or {}
+    if not isinstance(res.get("config"), dict):
+        log(f"[spread] rescore {run.kernel} seed {run.seed}: {got[2]} has no config to repeat")
+        return
+    cmd = [sys.executable, "-m", "affordvla.evaluate", *rescore_args(res, cfg.rescore), f"out={out}", "overwrite=true"]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    log_path = out.parent / f"{out.name}.log"
+    log(f"[spread] rescore {run.kernel} seed {run.seed} ({' '.join(cfg.rescore)}) -> {out}")
+    rc, timed_out, wall = run_logged(cmd, log_path, cfg.fit_timeout_s, cfg.verbose, env=kernel_env(run.kernel))
+    if rc != 0 or timed_out:
+        log(f"[spread] rescore {run.kernel} seed {run.seed}: " + (f"timed out after {cfg.fit_timeout_s:.0f}s" if timed_out
+            else f"exit {rc}: {failure_reason(log_path, 'no output')}"))
 
 
 # ============================================================================ table
@@ -314,6 +409,9 @@ def render(cfg: SpreadConfig, runs: Sequence[Run], probe: Dict[str, dict], meta:
              f"- overrides: {' '.join(cfg.overrides) or '(none)'}; seeds {list(cfg.seeds)}; kernel paths "
              + ", ".join(f"`{k}` ({' '.join(f'{a}={b}' for a, b in KERNELS[k].items()) or 'no switch'})" for k in cfg.kernels),
              f"- evaluation: {meta['sim']}, {meta['trials']} held-out episodes per run (the same episodes for every run)"]
+    if cfg.rescore:
+        lines.append(f"- re-scored: every run's final checkpoint evaluated again with `{' '.join(cfg.rescore)}` on the "
+                     "callback's own episodes and protocol (training unchanged: an inference-only setting)")
     if cfg.note:
         lines.append(f"- note: {cfg.note}")
     if probe:
@@ -389,20 +487,25 @@ def _spread(cfg: SpreadConfig) -> int:
     except KeyboardInterrupt:
         print("affordvla.spread: interrupted", file=sys.stderr)
         return 130
-    runs = [collect(r, sim, trials) for r in runs]
+    if cfg.rescore:
+        for r in runs:
+            rescore(cfg, r, sim, trials)
+    runs = [collect(r, sim, trials, cfg.rescore) for r in runs]
     meta = {"cpu": cpu_model(), "torch": torch.__version__, "threads": torch.get_num_threads(), "commit": git_commit(),
             "sim": sim, "trials": trials, "date": time.strftime("%Y-%m-%d %H:%M")}
     md = render(cfg, runs, probe, meta)
-    payload = {"experiment": cfg.experiment, "name": cfg.name, "overrides": list(cfg.overrides), "note": cfg.note, **meta,
+    payload = {"experiment": cfg.experiment, "name": cfg.name, "overrides": list(cfg.overrides),
+               "rescore": list(cfg.rescore), "note": cfg.note, **meta,
                "probe": probe, "runs": [r.to_dict() for r in runs], "summary": summary(runs)}
-    atomic_write_text(root / "spread.md", md)
-    atomic_write_text(root / "spread.json", json.dumps(payload, indent=1))
+    stem = "spread" + (f"_{rescore_tag(cfg.rescore)}" if cfg.rescore else "")
+    atomic_write_text(root / f"{stem}.md", md)
+    atomic_write_text(root / f"{stem}.json", json.dumps(payload, indent=1))
     if cfg.copy_to:
         dest = Path(cfg.copy_to)
-        atomic_write_text(dest / "spread.md", md)
-        atomic_write_text(dest / "spread.json", json.dumps(payload, indent=1))
+        atomic_write_text(dest / f"{stem}.md", md)
+        atomic_write_text(dest / f"{stem}.json", json.dumps(payload, indent=1))
     print(md)
-    print(f"[spread] wrote {root / 'spread.md'}, {root / 'spread.json'}" + (f" (and in {cfg.copy_to})" if cfg.copy_to else ""))
+    print(f"[spread] wrote {root / f'{stem}.md'}, {root / f'{stem}.json'}" + (f" (and in {cfg.copy_to})" if cfg.copy_to else ""))
     return 0 if all(r.status == "ok" for r in runs) else 1
 
 

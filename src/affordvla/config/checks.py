@@ -135,6 +135,15 @@ _ACTION_HEAD_COUNTS = ("state_dim", "action_dim", "chunk_size", "hidden_dim", "n
                        "num_inference_steps", "repeated_diffusion_steps", "num_timestep_buckets")
 
 
+def check_noise_scale(value: Any, key: str = "noise_scale") -> None:
+    """The flow's starting-noise scale (``action_head.noise_scale``, or an evaluate/serve override:
+    None there means the checkpoint's)."""
+    if value is not None and not 0.0 <= float(value) <= 1.0:
+        raise ConfigError(f"{key}={value}: must be in [0, 1] (1: the N(0, I) the flow was trained from"
+                          + ("" if key.startswith("action_head") else "; null: the checkpoint's action_head.noise_scale")
+                          + ")")
+
+
 def check_action_head(ah: Any, key: str = "action_head") -> None:
     """The flow-matching DiT's section (:class:`~affordvla.config.schema.ActionHeadConfig`)."""
     choice(f"{key}.block", ah.block, ACTION_HEAD_BLOCKS)
@@ -145,6 +154,7 @@ def check_action_head(ah: Any, key: str = "action_head") -> None:
         raise ConfigError(f"{key}.num_future_tokens={ah.num_future_tokens} must be >= 0")
     if ah.hidden_dim % ah.num_heads:
         raise ConfigError(f"{key}.hidden_dim={ah.hidden_dim} must be divisible by {key}.num_heads={ah.num_heads}")
+    check_noise_scale(ah.noise_scale, f"{key}.noise_scale")
     if ah.noise_beta_alpha <= 0 or ah.noise_beta_beta <= 0:
         raise ConfigError(f"{key}.noise_beta_alpha={ah.noise_beta_alpha} and {key}.noise_beta_beta={ah.noise_beta_beta} "
                           "must be > 0")

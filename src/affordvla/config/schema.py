@@ -246,6 +246,9 @@ class ActionHeadConfig:
     num_future_tokens: int = 32
     #: Euler steps of the flow at inference
     num_inference_steps: int = 4
+    #: the flow's starting point at inference is ``noise_scale * eps``, eps ~ N(0, I) (1: the
+    #: distribution it was trained from; < 1: a lower temperature, 0: the path from the noise's mean)
+    noise_scale: float = 1.0
     #: noise draws per sample in training (GR00T)
     repeated_diffusion_steps: int = 4
     #: Beta(alpha, beta) of the flow time t

@@ -54,6 +54,7 @@ import numpy as np
 from omegaconf import OmegaConf
 
 from affordvla import cli
+from affordvla.config.checks import check_noise_scale
 from affordvla.config.schema import EvalEpisodes
 from affordvla.config.store import config_dir
 from affordvla.errors import ConfigError
@@ -106,6 +107,7 @@ class EvalConfig(EvalEpisodes):
                                                 "pass (null: workers; 1: serialised)")
     batch_window_ms: float = cli.option(2.0, "how long the server waits for more queries to batch with the first")
     num_steps: Optional[int] = cli.option(None, "flow-matching integration steps (null: the checkpoint's)")
+    noise_scale: Optional[float] = cli.option(None, "scale of the flow's starting noise, in [0, 1] (null: the checkpoint's action_head.noise_scale)")
     episode_timeout_s: float = cli.option(300.0, "a worker that finishes no episode for this long is restarted")
     max_restarts: int = cli.option(2, "restarts per worker before its episodes count as lost")
     overwrite: bool = cli.option(False, "replace an existing out folder's results")
@@ -144,6 +146,9 @@ def check_eval_config(cfg, policy_cfg=None) -> None:
         raise ConfigError(f"venv={cfg.venv!r}; known sim venvs: {', '.join(SIM_VENVS)}")
     if cfg.max_steps is not None and cfg.max_steps < 1:
         raise ConfigError(f"max_steps={cfg.max_steps}: need at least 1")
+    if cfg.num_steps is not None and cfg.num_steps < 1:
+        raise ConfigError(f"num_steps={cfg.num_steps}: need at least 1 flow-matching step (null: the checkpoint's)")
+    check_noise_scale(cfg.noise_scale)
     p = cfg.protocol
     if p.max_steps < 1 or p.wait_steps < 0 or (p.execute_steps is not None and p.execute_steps < 1):
         raise ConfigError(f"protocol: max_steps>=1, wait_steps>=0, execute_steps>=1 or null; got {OmegaConf.to_container(p)}")
@@ -253,6 +258,9 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
         protocol["max_steps_override"] = int(cfg.max_steps)
     protocol.update(bench.protocol_info(cfg, plan, episodes))
     protocol["policy_noise"] = "seeded per request from (seed, episode id, query index)"
+    ah = policy_cfg.action_head
+    protocol["flow_steps"] = int(ah.num_inference_steps if cfg.num_steps is None else cfg.num_steps)
+    protocol["noise_scale"] = float(ah.get("noise_scale", 1.0) if cfg.noise_scale is None else cfg.noise_scale)
     plan_info = {"episodes_total": len(episodes), "sha256": plan_digest(episodes), **bench.plan_info(cfg, plan)}
     all_episodes = episodes
     if shard is not None:
@@ -261,7 +269,7 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
             raise ConfigError(f"shard={cfg.shard}: the plan has {len(all_episodes)} episodes, none for this shard")
     server = server_from_checkpoint(ckpt_path, device=cfg.device, num_steps=cfg.num_steps, seed=int(cfg.seed),
                                     dtype=cfg.dtype, max_batch=cfg.max_batch or cfg.workers,
-                                    batch_window_ms=cfg.batch_window_ms)
+                                    batch_window_ms=cfg.batch_window_ms, noise_scale=cfg.noise_scale)
     t_policy = time.perf_counter()
     server.start()
     bar = None

@@ -32,6 +32,7 @@ from websockets.sync.server import serve
 from affordvla_client.protocol import PROTOCOL_VERSION, ProtocolError, pack, unpack
 
 from affordvla import cli
+from affordvla.config.checks import check_noise_scale
 from affordvla.errors import ConfigError
 from affordvla.models.invariance import batch_invariant
 
@@ -57,6 +58,7 @@ class ServeConfig:
     batch_invariant: Optional[bool] = cli.option(None, "replies bit for bit a lone request's: batch only equal-length "
                                                        "instructions, heads per request (null: true on CPU, false on CUDA)")
     num_steps: Optional[int] = cli.option(None, "flow-matching integration steps (null: the checkpoint's action_head.num_inference_steps)")
+    noise_scale: Optional[float] = cli.option(None, "the flow's starting noise is scaled by this, in [0, 1] (null: the checkpoint's action_head.noise_scale)")
     max_request_mb: float = cli.option(16.0, "requests above this size get a too_large error reply")
     seed: int = cli.option(0, "seed of the flow-matching noise generator")
     log_every: int = cli.option(100, "log timing every N requests")
@@ -94,7 +96,7 @@ class PolicyServer:
 
     def __init__(self, policy, cfg, checkpoint: str | Path = "", host: str = "127.0.0.1", port: int = 0,
                  num_steps: int | None = None, max_request_bytes: int = 16 * 1024 * 1024, seed: int = 0,
-                 global_step: int | None = None, log_every: int = 100, token: str | None = None,
+                 noise_scale: float | None = None, global_step: int | None = None, log_every: int = 100, token: str | None = None,
                  max_batch: int = 8, batch_window_ms: float = 2.0, batch_invariant: Optional[bool] = None):
         if int(max_batch) < 1:
             raise ConfigError(f"max_batch={max_batch}: must be >= 1 (1 serialises inference)")
@@ -106,6 +108,8 @@ class PolicyServer:
         self.cfg = cfg
         self.host, self.port = host, port
         self.num_steps = num_steps
+        check_noise_scale(noise_scale)
+        self.noise_scale = None if noise_scale is None else float(noise_scale)
         self.max_request_bytes = int(max_request_bytes)
         self.views = list(policy.view_names)
         ah = cfg.action_head
@@ -312,7 +316,7 @@ class PolicyServer:
                "state": torch.stack([item.obs["state"] for item in batch]),
                "instruction": [item.obs["instruction"] for item in batch]}
         with torch.inference_mode(), batch_invariant(len(batch) if self.batch_invariant else 1):
-            out = self.policy.predict_action(obs, num_steps=self.num_steps, noise=noise)
+            out = self.policy.predict_action(obs, num_steps=self.num_steps, noise=noise, noise_scale=self.noise_scale)
         return [{k: v[i] for k, v in out.items()} for i in range(len(batch))]
 
     def handle(self, data: Any) -> dict[str, Any]:
@@ -428,7 +432,8 @@ class PolicyServer:
 def server_from_checkpoint(path: str | Path, host: str = "127.0.0.1", port: int = 0, device: str = "cpu",
                            num_steps: int | None = None, max_request_bytes: int = 16 * 1024 * 1024,
                            seed: int = 0, token: str | None = None, dtype: str = "auto", max_batch: int = 8,
-                           batch_window_ms: float = 2.0, batch_invariant: bool | None = None) -> PolicyServer:
+                           batch_window_ms: float = 2.0, batch_invariant: bool | None = None,
+                           noise_scale: float | None = None) -> PolicyServer:
     """A server for any checkpoint form ``load_policy`` reads (read once)."""
     # lazy: inference.checkpoint adds transformers (+2.4 s) to `serve --help` (1.9 s)
     from affordvla.inference.checkpoint import load_policy_and_step
@@ -436,7 +441,8 @@ def server_from_checkpoint(path: str | Path, host: str = "127.0.0.1", port: int 
     policy, cfg, step = load_policy_and_step(path, device=device, dtype=dtype)
     return PolicyServer(policy, cfg, checkpoint=str(path), host=host, port=port, num_steps=num_steps,
                         max_request_bytes=max_request_bytes, seed=seed, global_step=step, token=token,
-                        max_batch=max_batch, batch_window_ms=batch_window_ms, batch_invariant=batch_invariant)
+                        max_batch=max_batch, batch_window_ms=batch_window_ms, batch_invariant=batch_invariant,
+                        noise_scale=noise_scale)
 
 
 def is_loopback(host: str) -> bool:
@@ -472,6 +478,7 @@ def _serve(cfg: ServeConfig) -> int:
         raise ConfigError(f"max_batch={cfg.max_batch}: must be >= 1 (1 serialises inference)")
     if not 0 <= cfg.batch_window_ms <= 1000:
         raise ConfigError(f"batch_window_ms={cfg.batch_window_ms}: must be in [0, 1000]")
+    check_noise_scale(cfg.noise_scale)
     remote = not is_loopback(cfg.host)
     if remote and not cfg.allow_remote:
         raise ConfigError(f"host={cfg.host!r} is not a loopback address: other machines could send this policy "
@@ -483,7 +490,7 @@ def _serve(cfg: ServeConfig) -> int:
     server = server_from_checkpoint(cfg.checkpoint, cfg.host, cfg.port, cfg.device, cfg.num_steps,
                                     int(cfg.max_request_mb * 1024 * 1024), cfg.seed, token=token, dtype=cfg.dtype,
                                     max_batch=cfg.max_batch, batch_window_ms=cfg.batch_window_ms,
-                                    batch_invariant=cfg.batch_invariant)
+                                    batch_invariant=cfg.batch_invariant, noise_scale=cfg.noise_scale)
     server.log_every = cfg.log_every
     server.start()
     m = server.metadata

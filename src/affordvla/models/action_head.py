@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from affordvla.config.checks import check_action_head
+from affordvla.config.checks import check_action_head, check_noise_scale
 from affordvla.config.schema import ACTION_HEAD_BLOCKS, ActionHeadConfig
 from affordvla.models.invariance import per_sample
 
@@ -170,6 +170,7 @@ class FlowMatchingActionHead(nn.Module):
         self.output_dim = output_dim = int(cfg.output_dim)
         self.num_future_tokens = num_future_tokens = int(cfg.num_future_tokens)
         self.num_inference_steps = int(cfg.num_inference_steps)
+        self.noise_scale = float(cfg.noise_scale)
         self.repeated_diffusion_steps = int(cfg.repeated_diffusion_steps)
         self.noise_beta_alpha = float(cfg.noise_beta_alpha)
         self.noise_beta_beta = float(cfg.noise_beta_beta)
@@ -416,12 +417,16 @@ class FlowMatchingActionHead(nn.Module):
         num_steps: int | None = None,
         generator: torch.Generator | None = None,
         noise: Tensor | None = None,
+        noise_scale: float | None = None,
     ) -> Tensor:
-        """Euler-integrate from ``x_0 ~ N(0, I)`` to an action chunk ``a_{t:t+H}`` ``[B, H, D]`` (fp32).
+        """Euler-integrate from ``x_0 = s * eps``, ``eps ~ N(0, I)``, to an action chunk ``a_{t:t+H}``
+        ``[B, H, D]`` (fp32).
 
         ``num_steps`` (default ``num_inference_steps``) = N; ``t_i = i / N``, ``x += v(x, t_i) / N``.
-        ``noise`` ``[B, H, D]`` is ``x_0`` itself (drawn from ``generator`` when None): a batching
-        server draws each request's from that request's own generator. The condition's projection
+        ``noise`` ``[B, H, D]`` is ``eps`` (drawn from ``generator`` when None): a batching server
+        draws each request's from that request's own generator. ``noise_scale`` (default the
+        config's ``noise_scale``) = s: 1 starts from the distribution the flow was trained from, a
+        smaller s samples at a lower temperature. The condition's projection
         and every cross-attention block's K/V are computed once, not once per step; ``x`` is
         integrated in fp32 while the network runs in its weights' dtype.
         The module's train/eval mode is left to the caller.
@@ -430,12 +435,16 @@ class FlowMatchingActionHead(nn.Module):
         n_steps = self.num_inference_steps if num_steps is None else int(num_steps)
         if n_steps < 1:
             raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+        check_noise_scale(noise_scale)
+        scale = self.noise_scale if noise_scale is None else float(noise_scale)
         if noise is None:
             x = torch.randn(b, self.chunk_size, self.action_dim, device=cond.device, dtype=torch.float32,
                             generator=generator)
         else:
             self._check_chunk("noise", noise, b)
             x = noise.to(device=cond.device, dtype=torch.float32)
+        if scale != 1.0:
+            x = x * scale
         context = self.condition(cond, cond_mask)
         kv = self.cross_kv(context)
         dt = 1.0 / n_steps

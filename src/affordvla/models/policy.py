@@ -168,13 +168,14 @@ class AffordVLAPolicy(nn.Module):
 
     # ----------------------------------------------------------------- inference
     def _heads(self, enc: BackboneOutput, batch: Mapping[str, Any], norm_state: torch.Tensor, num_steps: int | None,
-               generator: torch.Generator | None, noise: torch.Tensor | None) -> dict[str, torch.Tensor]:
+               generator: torch.Generator | None, noise: torch.Tensor | None,
+               noise_scale: float | None = None) -> dict[str, torch.Tensor]:
         """Affordance pathway and action sampling on a backbone output: normalised actions (fp32),
         the logits and the selection where the model has them."""
         logits, _, cond = self._affordance(enc, batch, "predicted")
         z, z_mask = self._action_condition(enc, cond)
         out = {"actions": self.action_head.sample(z, z_mask, norm_state, num_steps=num_steps, generator=generator,
-                                                  noise=noise).float()}
+                                                  noise=noise, noise_scale=noise_scale).float()}
         if logits is not None:
             out["affordance_logits"] = logits.float()
         if cond.weights is not None:
@@ -183,12 +184,14 @@ class AffordVLAPolicy(nn.Module):
 
     @torch.no_grad()
     def predict_action(self, observation: Mapping[str, Any], num_steps: int | None = None,
-                       generator: torch.Generator | None = None, noise: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                       generator: torch.Generator | None = None, noise: torch.Tensor | None = None,
+                       noise_scale: float | None = None) -> dict[str, torch.Tensor]:
         """The one inference entry point (serving, sim evaluation).
 
         ``observation``: ``images`` [V, 3, H, W] or [B, V, 3, H, W] uint8, ``instruction`` str or
         list, ``state`` [S] or [B, S] in env units (+ ``masks`` for ``gt``/``external`` sources).
-        ``noise`` [B, H, D]: the flow's starting point x_0 (default: drawn from ``generator``); a
+        ``noise`` [B, H, D]: the flow's standard-normal draw (default: from ``generator``), scaled by
+        ``noise_scale`` (default ``action_head.noise_scale``) into its starting point x_0; a
         batching server passes each request's own draw (and runs this inside
         :func:`affordvla.models.invariance.batch_invariant`, so that a request's outputs are bit
         for bit a batch of one's).
@@ -217,7 +220,7 @@ class AffordVLAPolicy(nn.Module):
                     batch[key] = (m[None] if single else m).to(device)
             enc = self.backbone(batch["images"], batch["instruction"])
             norm_state = self.normalizer.state.normalize(state.to(device))
-            out = self._heads(enc, batch, norm_state, num_steps, generator, noise)
+            out = self._heads(enc, batch, norm_state, num_steps, generator, noise, noise_scale)
             out["actions"] = self.normalizer.action.unnormalize(out["actions"])
             return out
         finally:
