@@ -62,7 +62,7 @@ demo:
 SPREAD_ARGS ?=
 demo-spread: setup
 	$(PY) -m affordvla.spread experiment=quickstart seeds=[0,1,2] kernels=[threads1,threads1_avx2] parallel=2 \
-	  name=quickstart_ema copy_to=benchmarks/results/spread/quickstart_ema $(SPREAD_ARGS)
+	  name=quickstart copy_to=benchmarks/results/spread/quickstart $(SPREAD_ARGS)
 
 # the CPU ablation rows of the README (same task, data, seeds and evaluation as the demo)
 demo-ablations: setup

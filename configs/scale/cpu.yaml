@@ -35,6 +35,12 @@ pooling:
   position_frequencies: 4
   # ... weighted by the soft predicted mask, which places the cube inside a patch (extension)
   position_weights: mask
+# sampling (issue 20): 8 Euler steps from noise at half the training temperature. Chosen on 50
+# validation episodes per EMA checkpoint of the spread (mean 70.7% -> 83.3%, minimum 58% -> 72%;
+# benchmarks/README.md "inference settings"); training is unchanged by either key
+action_head:
+  num_inference_steps: 8
+  noise_scale: 0.5
 data:
   batch_size: 32   # 1.7x the samples/s of 16 on 2 cores
   cache: memory    # every frame decoded once at start-up (~300 MB): no video decoding per step
