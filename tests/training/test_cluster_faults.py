@@ -491,3 +491,30 @@ def test_checkpoints_written_before_resume_became_a_group_still_load():
 
     cfg = stored_config({"name": "old", "resume": "auto"})
     assert cfg.resume.mode == "auto" and list(cfg.resume.allow_changes) == []
+
+
+def test_a_second_signal_during_a_hung_step_stops_the_process_at_once(tmp_path):
+    """The first SIGTERM asks for a checkpoint at the step's end; a step that never ends (a hung
+    collective) would then ignore every later SIGTERM. The second one takes the default action."""
+    script = tmp_path / "hung.py"
+    script.write_text(
+        "import os, signal, sys, time\n"
+        "from affordvla.training.preemption import Preemption\n"
+        "p = Preemption(None)\n"
+        "p.on_train_start(None, None)\n"
+        "os.kill(os.getpid(), signal.SIGTERM)\n"
+        "assert p.signum == signal.SIGTERM\n"
+        "print('noted', flush=True)\n"
+        "while True:\n"
+        "    time.sleep(0.05)\n")
+    proc = subprocess.Popen([sys.executable, str(script)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        assert proc.stdout.readline().strip() == "noted", proc.stderr.read()
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == -signal.SIGTERM, err
+    assert "checkpointing at the end of this training step" in err
+    assert "SIGTERM received again before the step ended: stopping now" in err

@@ -102,11 +102,19 @@ class Preemption(Checkpoint):
 
     # ----------------------------------------------------------------- handlers
     def _note(self, signum: int, frame: Any) -> None:
+        # async-signal-safe: no logging machinery inside a handler
+        name = signal.Signals(signum).name
         if self.signum is None:
             self.signum = signum
-            # async-signal-safe: no logging machinery inside a handler
-            os.write(2, f"[affordvla] {signal.Signals(signum).name} received: checkpointing at the end of this "
-                        "training step\n".encode())
+            os.write(2, f"[affordvla] {name} received: checkpointing at the end of this training step (send it "
+                        "again to stop at once, without a checkpoint)\n".encode())
+            return
+        # a second signal: the step did not end (a hung collective, a stuck loader); the default
+        # action, at once, instead of a process that only SIGKILL stops
+        os.write(2, f"[affordvla] {name} received again before the step ended: stopping now, without a "
+                    "checkpoint\n".encode())
+        signal.signal(signum, signal.SIG_DFL)
+        os.kill(os.getpid(), signum)
 
     def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         # Lightning registers its handlers just before training starts; ours replace them until teardown
