@@ -366,6 +366,10 @@ def rescore(cfg: SpreadConfig, run: Run, sim: str, trials: int, log=print) -> No
     if not isinstance(res.get("config"), dict):
         log(f"[spread] rescore {run.kernel} seed {run.seed}: {got[2]} has no config to repeat")
         return
+    ckpt = Path(str(res["config"].get("checkpoint", "")))
+    if not ckpt.exists() and "checkpoints" in ckpt.parts:  # the run folder moved: the same place under it
+        res = {**res, "config": {**res["config"],
+                                 "checkpoint": str(run.run_dir.joinpath(*ckpt.parts[ckpt.parts.index("checkpoints"):]))}}
     cmd = [sys.executable, "-m", "affordvla.evaluate", *rescore_args(res, cfg.rescore), f"out={out}", "overwrite=true"]
     out.parent.mkdir(parents=True, exist_ok=True)
     log_path = out.parent / f"{out.name}.log"
