@@ -13,6 +13,9 @@ import textwrap
 from pathlib import Path
 from typing import Sequence
 
+import hydra
+# Hydra's private Callbacks (pinned hydra-core 1.3): hydra.main builds the same context for run_job
+from hydra._internal.callbacks import Callbacks
 from hydra.core.hydra_config import HydraConfig
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.core.utils import run_job
@@ -107,9 +110,6 @@ def _fit(cfg: DictConfig, args: Sequence[str]) -> int:
     schedule = None if cfg.dry_run else check_fit_config(cfg)  # before the run folder exists
     with open_dict(cfg.hydra):
         cfg.hydra.mode = RunMode.RUN
-    # Hydra's private Callbacks (pinned hydra-core 1.3): hydra.main builds the same context
-    from hydra._internal.callbacks import Callbacks
-
     ret = run_job(task_function=lambda task_cfg: _task(task_cfg, schedule), config=cfg, job_dir_key="hydra.run.dir",
                   job_subdir_key=None, hydra_context=HydraContext(config_loader=None, callbacks=Callbacks(cfg)))
     return ret.return_value  # re-raises what the run raised
@@ -137,8 +137,6 @@ def _task(cfg: DictConfig, schedule) -> int:
 
 
 def _hydra_main() -> None:
-    import hydra
-
     register_configs()
 
     @hydra.main(config_path=str(config_dir()), config_name="fit", version_base="1.3")
