@@ -137,3 +137,18 @@ def test_console_script_runs_when_installed():
         pytest.skip("console scripts not installed in this environment (pip install -e . writes them)")
     r = subprocess.run([str(exe), "--help"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "checkpoint" in r.stdout
+
+
+def test_an_unparsable_value_is_named_with_the_way_to_quote_it():
+    """A YAML error in one value names that argument alone (not the whole command line) and how to quote it."""
+    @dataclass
+    class Small:
+        note: str = ""
+        n: int = 1
+
+    with pytest.raises(ConfigError) as err:
+        cli.parse_config(Small, ["n=2", "note=a: b: c"])
+    msg = str(err.value)
+    assert msg.startswith("cannot parse 'note=a: b: c': mapping values are not allowed here") and "n=2" not in msg
+    assert """note='"a: b: c"'""" in msg
+    assert cli.parse_config(Small, ['note="a: b: c"']).note == "a: b: c"

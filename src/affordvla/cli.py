@@ -197,6 +197,18 @@ def _help_of(schema: type, key: str) -> str:
     return next((k.help for k in keys(schema) if k.key == key), "")
 
 
+def _unparsable(dotlist: Sequence[str], exc: Exception) -> str:
+    """The argument a parse failed on (each is parsed alone to find it), with YAML's reason."""
+    for item in dotlist:
+        try:
+            OmegaConf.from_dotlist([item])
+        except Exception as one:  # noqa: BLE001 - any parse error of this item
+            key, _, raw = item.partition("=")
+            return (f"cannot parse {item!r}: {str(one).splitlines()[0]}. Values are YAML; quote one that has ': ', "
+                    f"'#' or brackets in it: {key}='\"{raw}\"'")
+    return f"cannot parse the arguments {list(dotlist)}: {str(exc).splitlines()[0]}"
+
+
 def parse_config(schema: type, argv: Sequence[str], *, bases: Sequence[Any] = (), positional: str | None = None,
                  passthrough: str | None = None, as_object: bool = True) -> Any:
     """``key=value`` arguments over ``bases`` (mappings or configs, e.g. a preset file) over the
@@ -228,10 +240,8 @@ def parse_config(schema: type, argv: Sequence[str], *, bases: Sequence[Any] = ()
         dotlist.append(f"{key}={raw}")
     try:
         cli = OmegaConf.from_dotlist(dotlist)
-    except OmegaConfBaseException as exc:
-        raise ConfigError(f"cannot parse the arguments {dotlist}: {str(exc).splitlines()[0]}") from None
-    except Exception as exc:  # yaml errors in a value
-        raise ConfigError(f"cannot parse the arguments {dotlist}: {exc}") from None
+    except Exception as exc:  # OmegaConf's own errors, and yaml errors in a value
+        raise ConfigError(_unparsable(dotlist, exc)) from None
     try:
         merged = OmegaConf.merge(OmegaConf.structured(schema), *bases, cli)
         OmegaConf.to_container(merged, throw_on_missing=True)
