@@ -47,6 +47,7 @@ from affordvla.ablation.ablate import (LOG_TAIL_LINES, Job, _metrics, _read_json
                                        failure_reason)
 from affordvla.ablation.kernel_probe import KERNEL_SWITCHES
 from affordvla.errors import ConfigError
+from affordvla.training.resume_check import flatten
 from affordvla.utils.io import atomic_write_text
 from affordvla.utils.proc import run_logged, tail
 from affordvla.utils.stats import wilson_interval
@@ -329,21 +330,9 @@ def _yaml(v: Any) -> str:
 def rescore_args(result: dict, extra: Sequence[str]) -> List[str]:
     """``affordvla.evaluate`` arguments that repeat the evaluation of ``result`` (a results.json: its
     resolved ``config``) on the same checkpoint and episodes, with ``extra`` (key=value) on top."""
-    keys = {e.split("=", 1)[0] for e in extra}
-    args: List[str] = []
-
-    def flat(key: str, value: Any) -> None:
-        if key in keys:
-            return
-        if isinstance(value, dict):
-            for k, v in value.items():
-                flat(f"{key}.{k}", v)
-        else:
-            args.append(f"{key}={_yaml(value)}")
-
-    for k, v in result["config"].items():
-        if k not in ("out", "overwrite", "videos", "shard"):
-            flat(k, v)
+    dropped = ("out", "overwrite", "videos", "shard", *(e.split("=", 1)[0] for e in extra))
+    args = [f"{k}={_yaml(v)}" for k, v in flatten(result["config"]).items()
+            if not any(k == d or k.startswith(f"{d}.") for d in dropped)]
     return [*args, "videos=0", *extra]
 
 
