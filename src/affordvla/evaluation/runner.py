@@ -260,7 +260,7 @@ def evaluate(cfg, progress: bool = True) -> dict[str, Any]:
     protocol["policy_noise"] = "seeded per request from (seed, episode id, query index)"
     ah = policy_cfg.action_head
     protocol["flow_steps"] = int(ah.num_inference_steps if cfg.num_steps is None else cfg.num_steps)
-    protocol["noise_scale"] = float(ah.get("noise_scale", 1.0) if cfg.noise_scale is None else cfg.noise_scale)
+    protocol["noise_scale"] = float(ah.noise_scale if cfg.noise_scale is None else cfg.noise_scale)
     plan_info = {"episodes_total": len(episodes), "sha256": plan_digest(episodes), **bench.plan_info(cfg, plan)}
     all_episodes = episodes
     if shard is not None:
