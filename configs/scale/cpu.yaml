@@ -20,7 +20,7 @@ scale:
   # The paper's stage 1 freezes a pretrained VLM; this VLM starts from random weights, so stage 1
   # trains it with the affordance head on the mask loss (action head and W_aff still frozen).
   stage1:
-    fraction: 0.2
+    steps: 400       # as at 2,000 steps (fraction 0.2): the 500 steps added go to stage 2 (issue 20)
     freeze: [action_head, w_aff]
 record:
   enabled: true
@@ -56,10 +56,12 @@ optim:
     enabled: true
     decay: 0.999
 trainer:
-  max_steps: 2000
-  # the DiT's network and the VLM's decoder layers compiled for training (inductor's C++ kernels;
-  # ~1 min of compilation inside the first steps, counted in the run's time)
-  compile: [action_head, language_model]
+  # 2,500 steps (issue 20): the validation action loss still fell ~2.5x from step 1000 to 2000 on
+  # every run of the 2,000-step spread; the compiled vision and affordance head pay for most of it
+  max_steps: 2500
+  # every trained part compiled for training (inductor's C++ kernels; ~1 min of compilation inside
+  # the first steps, counted in the run's time)
+  compile: [action_head, language_model, vision, affordance_head]
   val_check_interval: 1000
   num_sanity_val_steps: 0
 callbacks:
