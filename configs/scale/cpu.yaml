@@ -21,6 +21,7 @@ scale:
   # trains it with the affordance head on the mask loss (action head and W_aff still frozen).
   stage1:
     steps: 400       # as at 2,000 steps (fraction 0.2): the 500 steps added go to stage 2 (issue 20)
+    fraction: null
     freeze: [action_head, w_aff]
 record:
   enabled: true
