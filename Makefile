@@ -55,16 +55,15 @@ demo:
 	$(MAKE) --no-print-directory -j2 setup
 	$(PY) -m affordvla.fit experiment=quickstart
 
-# the demo's success as a spread (README: the main job): its exact config under 3 training seeds x 3 CPU
-# kernel paths: `default` (two threads: what `make demo` runs), one at a time, then `threads1` and
-# `threads1_avx2` (one intra-op thread each, default ISA and ATEN_CPU_CAPABILITY=avx2), two at a time;
+# the demo's success as a spread (README: the main job): its exact config under 3 training seeds x 2 CPU
+# kernel paths at the machine's two threads, `default` (what `make demo` runs) and `avx2`
+# (ATEN_CPU_CAPABILITY=avx2: the rounding of a CPU without AVX-512), one run at a time (~70 min);
 # 50 held-out sim episodes each; every run, then mean and minimum. Rerunning continues where it stopped.
-# SPREAD_ARGS: e.g. name=mine seeds=[0,1,2,3]
+# SPREAD_ARGS: e.g. name=mine seeds=[0,1,2,3]; kernels=[default,avx2,threads1,threads1_avx2] adds
+# the one-thread paths (~35 min per pair of runs more)
 SPREAD_ARGS ?=
 demo-spread: setup
-	$(PY) -m affordvla.spread experiment=quickstart seeds=[0,1,2] kernels=[default] parallel=1 probe=false \
-	  name=quickstart $(SPREAD_ARGS) || true
-	$(PY) -m affordvla.spread experiment=quickstart seeds=[0,1,2] kernels=[default,threads1,threads1_avx2] parallel=2 \
+	$(PY) -m affordvla.spread experiment=quickstart seeds=[0,1,2] kernels=[default,avx2] parallel=1 \
 	  name=quickstart copy_to=benchmarks/results/spread/quickstart $(SPREAD_ARGS)
 
 # the CPU ablation rows of the README (same task, data, seeds and evaluation as the demo)

@@ -20,8 +20,9 @@ scale:
   # The paper's stage 1 freezes a pretrained VLM; this VLM starts from random weights, so stage 1
   # trains it with the affordance head on the mask loss (action head and W_aff still frozen).
   stage1:
-    steps: 400       # as at 2,000 steps (fraction 0.2): the 500 steps added go to stage 2 (issue 20)
-    fraction: null
+    # 400 of 2,500 steps, as 0.2 of 2,000 before: the 500 steps added went to stage 2 (issue 20);
+    # a fraction, so that a shorter trainer.max_steps (a quick check) still has both stages
+    fraction: 0.16
     freeze: [action_head, w_aff]
 record:
   enabled: true

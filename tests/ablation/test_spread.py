@@ -136,3 +136,56 @@ def test_collect_reports_the_rescored_evaluation(tmp_path):
                                                   "wall_s": 12.5}))
     got = spread.collect(spread.Run("default", 0, d), "pick_cube", 4, ["noise_scale=0.5"])
     assert (got.status, got.successes, got.phases.get("sim_eval")) == ("ok", 3, 12.5)
+
+
+def _finished_run(d, config_yaml: str):
+    (d / "checkpoints").mkdir(parents=True)
+    (d / "checkpoints" / "last.ckpt").write_bytes(b"x")
+    (d / "metrics.json").write_text(json.dumps({"val/action_mse": 0.005}))
+    (d / "config.yaml").write_text(config_yaml)
+    cb = d / "sim_eval" / "step_10"
+    cb.mkdir(parents=True)
+    (cb / "results.json").write_text(json.dumps({"sim": "pick_cube", "episodes": 50, "successes": 40, "trials": 50,
+                                                 "config": {"sim": "pick_cube"}}))
+    (d / "sim_eval" / "results.jsonl").write_text(json.dumps({"status": "ok", "step": 10, "out": str(cb)}) + "\n")
+
+
+def test_a_run_trained_with_another_config_is_stale_not_collected(tmp_path, capsys):
+    """A finished run whose resolved config differs from what the spread composes now (a recipe
+    changed since it trained) is retrained by launch=missing and reported failed by launch=never,
+    with the keys that differ; where the run and its data live does not count."""
+    from omegaconf import OmegaConf
+
+    from affordvla.config.store import compose_config
+
+    cfg = spread.parse_args([f"runs_dir={tmp_path}", "seeds=[0]", "kernels=[default]", "probe=false"])
+    run = spread.plan(cfg)[0]
+    composed = compose_config(spread.fit_command(cfg, run)[3:])
+    # as fit writes it, from another folder (a copied run) and with an absolute data root
+    composed.run_dir, composed.trainer.enable_progress_bar = "/elsewhere/run", True
+    composed.data.sources[0].root = "/abs/data/pick_cube"
+    _finished_run(run.run_dir, OmegaConf.to_yaml(composed, resolve=True))
+    assert spread.stale(cfg, run).changes == []
+    assert spread.finished(run, "pick_cube", 50)
+    assert spread.collect(run, "pick_cube", 50).successes == 40
+
+    composed.trainer.max_steps = 1234
+    (run.run_dir / "config.yaml").write_text(OmegaConf.to_yaml(composed, resolve=True))
+    run = spread.stale(cfg, spread.plan(cfg)[0])
+    assert len(run.changes) == 1 and run.changes[0].startswith("trainer.max_steps: 1234 -> ")
+    assert not spread.finished(run, "pick_cube", 50)
+    got = spread.collect(run, "pick_cube", 50)
+    assert got.status == "failed" and "trained with another config (trainer.max_steps: 1234" in got.reason
+    assert spread.main([f"runs_dir={tmp_path}", "seeds=[0]", "kernels=[default]", "probe=false", "dry_run=true"]) == 0
+    assert "train (" in capsys.readouterr().out
+    # the same check in ablate: the job is not done, and launch=never reports why
+    from affordvla.ablation import ablate
+
+    acfg = ablate.parse_args(["table=integration_cpu", "preset=cpu", "seeds=[0]", "rows=[ablation_afford_vla]",
+                              f"runs_dir={tmp_path / 'ab'}", "launch=never"])
+    settings = ablate.settings_from(acfg)
+    job = ablate.jobs_for(acfg)[0]
+    _finished_run(job.run_dir, OmegaConf.to_yaml(composed, resolve=True))
+    assert not settings.done(job) and any(c.startswith("trainer.max_steps: 1234") for c in settings.stale(job))
+    res = ablate.Runner(settings, log=lambda *_: None).train(job, "never")
+    assert res.train == "failed" and "trained with another config" in res.train_reason

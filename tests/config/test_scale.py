@@ -64,12 +64,12 @@ def test_cli_scale_beats_the_rows_default_and_leaves_the_axes_alone(compose):
     paper = compose("experiment=ablation_pooling_soft", scale=False)
     cpu = compose("experiment=ablation_pooling_soft", "scale=cpu", scale=False)
     assert paper.backbone.preset == "qwen3vl_4b" and paper.data.name == "lerobot" and paper.trainer.max_steps == 144000
-    assert cpu.backbone.preset == "tiny" and cpu.record.task == "pick_cube" and cpu.trainer.max_steps == 2000
+    assert cpu.backbone.preset == "tiny" and cpu.record.task == "pick_cube" and cpu.trainer.max_steps == 2500
     for c in (paper, cpu):
         assert (c.affordance.source, c.schedule.name, c.pooling.name) == ("internal", "two_stage", "soft")
     # stage 1 follows the scale: the paper freezes its pretrained VLM, the random-init CPU model trains it
     assert paper.schedule.stages[0].steps == 4000 and "vlm" in paper.schedule.stages[0].freeze
-    assert cpu.schedule.stages[0].fraction == 0.2 and "vlm" not in cpu.schedule.stages[0].freeze
+    assert cpu.schedule.stages[0].fraction == 0.16 and "vlm" not in cpu.schedule.stages[0].freeze
     # a stage key set on the command line still wins over the scale's
     assert compose("experiment=ablation_pooling_soft", "scale=cpu", "schedule.stages.0.fraction=0.3",
                    scale=False).schedule.stages[0].fraction == 0.3

@@ -4,8 +4,9 @@ Trains, evaluates and tabulates one of the paper's ablation tables (``pooling``,
 ``training_strategy``, ``integration``, ``main_ablation``; rows in :data:`affordvla.reporting.tables.ABLATIONS`).
 For each row x seed the run folder is ``<runs_dir>/<table>/<experiment>/seed<k>``:
 
-1. a run that finished (``metrics.json`` and ``checkpoints/last.ckpt``) is collected;
-   otherwise, as ``launch`` allows (``missing``: unfinished runs; ``all``: every run, the old
+1. a run that finished (``metrics.json`` and ``checkpoints/last.ckpt``) with the config the job
+   composes to now is collected (a run trained with another one, e.g. before a recipe changed,
+   counts as unfinished: :meth:`Job.config_changes`); otherwise, as ``launch`` allows (``missing``: unfinished runs; ``all``: every run, the old
    folder removed first; ``never``: none), it is trained in a subprocess::
 
        python -m affordvla.fit experiment=<experiment> seed=<k> run_dir=<dir> scale=<preset's scale> <preset overrides> <overrides>
@@ -54,6 +55,7 @@ from affordvla import cli
 from affordvla.errors import ConfigError
 from affordvla.reporting.figures import ablation_figure
 from affordvla.reporting.tables import ABLATIONS, SeedResult, ablation_table
+from affordvla.training.resume_check import covered, flatten
 from affordvla.utils.io import atomic_write_text
 from affordvla.utils.proc import run_logged, tail
 
@@ -212,6 +214,43 @@ class Job:
         # last.ckpt is a folder under DeepSpeed
         return (self.run_dir / "metrics.json").is_file() and (self.run_dir / "checkpoints" / "last.ckpt").exists()
 
+    def config_changes(self, fit_command: Sequence[str]) -> list[str]:
+        """``key: trained -> now`` for each key of this finished run's resolved config
+        (``<run_dir>/config.yaml``) that differs from what ``fit_command`` composes to now: a YAML
+        file, a schema default or an override changed since the run trained, so its result is not
+        this job's. Keys in :data:`SAME_RUN_KEYS` and keys only one side has (a config written by
+        another version) are not compared; a run without ``config.yaml`` gives []."""
+        stored_path = self.run_dir / "config.yaml"
+        if not stored_path.is_file():
+            return []
+        # lazy: config.store imports Hydra (+80 ms), which `ablate --help` and a bad key answer without
+        from affordvla.config.store import compose_config
+
+        i = list(fit_command).index("affordvla.fit") + 1
+        now = flatten(OmegaConf.to_container(compose_config(list(fit_command)[i:]), resolve=True))
+        trained = flatten(OmegaConf.to_container(OmegaConf.load(stored_path), resolve=True))
+        return [f"{k}: {_short(trained[k])} -> {_short(now[k])}" for k in sorted(set(now) & set(trained))
+                if trained[k] != now[k] and not covered(k, SAME_RUN_KEYS)]
+
+
+#: keys a finished run's config may differ in and still be the job's run: where the run and its
+#: data live (a copied run, a relative or absolute data root; the data's identity is its fingerprint,
+#: which fit checks), its name, what it logs and reports, and how often the sim callback ran before
+#: the final checkpoint (whose result is the one collected)
+SAME_RUN_KEYS = ("run_dir", "name", "trainer.enable_progress_bar", "data.sources.*.root", "logger", "report",
+                 "callbacks.sim_eval.every_n_steps")
+
+
+def stale_reason(changes: Sequence[str], show: int = 4) -> str:
+    """One line: the run trained with another config, and the first keys that differ."""
+    more = f" and {len(changes) - show} more" if len(changes) > show else ""
+    return f"trained with another config ({'; '.join(changes[:show])}{more})"
+
+
+def _short(v: Any) -> str:
+    text = repr(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
 
 @dataclass
 class Settings:
@@ -220,10 +259,24 @@ class Settings:
     preset_name: str
     trials: int
     workers: int
+    _changes: Dict[Path, list[str]] = field(default_factory=dict, repr=False)
 
     @property
     def sim(self) -> str | None:
         return self.preset.sim
+
+    def stale(self, job: Job) -> list[str]:
+        """How a finished run's config differs from this job's (:meth:`Job.config_changes`; [] for
+        an unfinished run, composed once per job)."""
+        if not job.finished:
+            return []
+        if job.run_dir not in self._changes:
+            self._changes[job.run_dir] = job.config_changes(self.fit_command(job))
+        return self._changes[job.run_dir]
+
+    def done(self, job: Job) -> bool:
+        """The job's run finished with the config it would train with now."""
+        return job.finished and not self.stale(job)
 
     def fit_command(self, job: Job) -> list[str]:
         cmd = [sys.executable, "-m", "affordvla.fit", f"experiment={job.experiment}", f"seed={job.seed}",
@@ -362,11 +415,18 @@ class Runner:
     def train(self, job: Job, launch: str) -> SeedResult:
         res = SeedResult(seed=job.seed, run_dir=str(job.run_dir))
         status_path = job.run_dir / "ablate.json"
-        if job.finished and launch != "all":
+        changed = self.s.stale(job)
+        if self.s.done(job) and launch != "all":
             res.train = "ok"
             if not status_path.is_file():
                 res.notes.append("collected (not launched by affordvla.ablate)")
             return res
+        if changed:
+            why = stale_reason(changed)
+            if launch == "never":
+                res.train, res.train_reason = "failed", f"{why}; launch=missing retrains it"
+                return res
+            self.log(f"[ablate] {job.experiment} seed {job.seed}: {why}: retraining")
         if launch == "never":
             prev = _read_json(status_path) or {}
             if prev.get("train") == "failed":
@@ -476,10 +536,12 @@ def write_outputs(settings: Settings, results: dict[str, list[SeedResult]]) -> P
 def _ablate(cfg: AblateConfig) -> int:
     settings = settings_from(cfg)
     jobs = jobs_for(cfg)
-    to_launch = [j for j in jobs if cfg.launch == "all" or (cfg.launch == "missing" and not j.finished)]
+    to_launch = [j for j in jobs if cfg.launch == "all" or (cfg.launch == "missing" and not settings.done(j))]
     if cfg.dry_run:
         for j in jobs:
-            action = "train" if j in to_launch else ("collect" if j.finished else "not run (launch=never)")
+            action = "train" if j in to_launch else ("collect" if settings.done(j) else "not run (launch=never)")
+            if settings.stale(j):
+                action += f" ({stale_reason(settings.stale(j))})"
             print(f"[ablate] {j.experiment} seed {j.seed}: {action} ({j.run_dir})")
             if j in to_launch:
                 print("  " + shlex.join(settings.fit_command(j)))

@@ -44,7 +44,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 from affordvla import cli
 from affordvla.ablation.ablate import (LOG_TAIL_LINES, Job, _metrics, _read_json, _sim_from_result, callback_result,
-                                       failure_reason)
+                                       failure_reason, stale_reason)
 from affordvla.ablation.kernel_probe import KERNEL_SWITCHES
 from affordvla.errors import ConfigError
 from affordvla.training.resume_check import flatten
@@ -177,6 +177,8 @@ class Run:
     grasp_err_cm: Dict[str, float] = field(default_factory=dict)
     metrics: Dict[str, float] = field(default_factory=dict)
     phases: Dict[str, float] = field(default_factory=dict)
+    #: how the finished run's config differs from the one it would train with now (filled by stale)
+    changes: List[str] = field(default_factory=list)
 
     @property
     def job(self) -> Job:
@@ -225,8 +227,15 @@ def eval_settings(cfg: SpreadConfig) -> tuple[str, int]:
     return str(se.sim), int(se.trials)
 
 
+def stale(cfg: SpreadConfig, run: Run) -> Run:
+    """Fill ``run.changes``: a finished run trained with another config than the one ``cfg`` composes
+    to now (a recipe changed since) is not this spread's run (:meth:`Job.config_changes`)."""
+    run.changes = run.job.config_changes(fit_command(cfg, run)) if run.job.finished else []
+    return run
+
+
 def finished(run: Run, sim: str, trials: int) -> bool:
-    return run.job.finished and callback_result(run.job, sim, trials) is not None
+    return run.job.finished and not run.changes and callback_result(run.job, sim, trials) is not None
 
 
 # ============================================================================ probe
@@ -280,6 +289,9 @@ def collect(run: Run, sim: str, trials: int, rescore_keys: Sequence[str] = ()) -
     if not run.job.finished:
         run.status = "failed" if status.get("reason") else "not run"
         run.reason = str(status.get("reason") or ("unfinished run folder" if run.run_dir.exists() else ""))
+        return run
+    if run.changes:
+        run.status, run.reason = "failed", f"{stale_reason(run.changes)}; launch=missing retrains it"
         return run
     got = callback_result(run.job, sim, trials)
     if got is None:
@@ -349,7 +361,7 @@ def rescore(cfg: SpreadConfig, run: Run, sim: str, trials: int, log=print) -> No
     under the run's kernel path (as the callback ran inside the training's environment)."""
     got = callback_result(run.job, sim, trials)
     out = rescore_dir(cfg, run)
-    if got is None or (cfg.launch != "all" and _sim_from_result(_read_json(out / "results.json"), sim, trials)):
+    if got is None or run.changes or (cfg.launch != "all" and _sim_from_result(_read_json(out / "results.json"), sim, trials)):
         return
     res = _read_json(Path(got[2])) or {}
     if not isinstance(res.get("config"), dict):
@@ -451,12 +463,13 @@ def _spread(cfg: SpreadConfig) -> int:
     import torch
 
     sim, trials = eval_settings(cfg)
-    runs = plan(cfg)
+    runs = [stale(cfg, r) for r in plan(cfg)]
     root = runs[0].run_dir.parents[1]
     to_launch = [r for r in runs if cfg.launch == "all" or (cfg.launch == "missing" and not finished(r, sim, trials))]
     if cfg.dry_run:
         for r in runs:
-            print(f"[spread] {r.kernel} seed {r.seed}: {'train' if r in to_launch else 'collect'} ({r.run_dir})")
+            why = f", {stale_reason(r.changes)}" if r.changes else ""
+            print(f"[spread] {r.kernel} seed {r.seed}: {'train' if r in to_launch else 'collect'} ({r.run_dir}{why})")
             if r in to_launch:
                 env = " ".join(f"{a}={b}" for a, b in KERNELS[r.kernel].items())
                 print("  " + (env + " " if env else "") + shlex.join(fit_command(cfg, r)))
@@ -468,6 +481,9 @@ def _spread(cfg: SpreadConfig) -> int:
         atomic_write_text(probe_path, json.dumps(probe, indent=1))
     if cfg.probe_only:
         return 0 if all("error" not in v for v in probe.values()) else 1
+    for r in to_launch:
+        if r.changes and cfg.launch == "missing":
+            print(f"[spread] {r.kernel} seed {r.seed}: {stale_reason(r.changes)}: retraining")
     try:
         if cfg.parallel > 1 and len(to_launch) > 1:
             from concurrent.futures import ThreadPoolExecutor
@@ -480,6 +496,7 @@ def _spread(cfg: SpreadConfig) -> int:
     except KeyboardInterrupt:
         print("affordvla.spread: interrupted", file=sys.stderr)
         return 130
+    runs = [stale(cfg, r) if r in to_launch else r for r in runs]  # the retrained runs: the current config
     if cfg.rescore:
         for r in runs:
             rescore(cfg, r, sim, trials)
