@@ -12,6 +12,7 @@ from typing import Any, Mapping
 
 import torch
 
+from affordvla.config.schema import AffordanceConfig
 from affordvla.models.pooling import AffordanceEmbedder, PoolingOutput
 from affordvla.registry import Registry
 from affordvla.segmenters import SEGMENTERS
@@ -143,10 +144,13 @@ class OracleAffordance(AffordanceSource):
     pooled_mask_key = "masks"
 
 
-def build_affordance_source(name: str, mask_key: str, segmenter: str | None = None) -> AffordanceSource:
+def build_affordance_source(cfg: AffordanceConfig) -> AffordanceSource:
+    """The ``affordance`` section (:class:`~affordvla.config.schema.AffordanceConfig`: ``source``,
+    ``mask_key``, ``segmenter``) -> its source, with its frozen segmenter where it names one."""
+    name, segmenter = cfg.source, cfg.segmenter
     seg = None
     if segmenter is not None:
         if name != "external":
             raise ValueError(f"affordance.segmenter={segmenter!r} applies to affordance.source=external only, not {name!r}")
         seg = SEGMENTERS.get(segmenter)()
-    return AFFORDANCE_SOURCES.get(name)(mask_key=mask_key, segmenter=seg)
+    return AFFORDANCE_SOURCES.get(name)(mask_key=cfg.mask_key, segmenter=seg)

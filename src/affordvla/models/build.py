@@ -61,7 +61,7 @@ def build_backbone(cfg: DictConfig, num_aff_queries: int) -> Qwen3VLBackbone:
 
 def build_policy(cfg: DictConfig, stats: dict[str, Any]) -> AffordVLAPolicy:
     """The whole Afford-VLA policy from a validated config and normalisation stats."""
-    source = build_affordance_source(cfg.affordance.source, cfg.affordance.mask_key, cfg.affordance.segmenter)
+    source = build_affordance_source(cfg.affordance)
     k_aff = cfg.affordance_head.num_queries if source.has_head else 0
     backbone = build_backbone(cfg, k_aff)
     head = None

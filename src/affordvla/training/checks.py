@@ -61,7 +61,7 @@ def check_fit_config(cfg: DictConfig, check_data_paths: bool = True) -> Training
         choice("affordance.segmenter (one that runs on an observation alone)", cfg.affordance.segmenter, ("color_prompt",))
         if cfg.affordance.source != "external":
             raise ConfigError(f"affordance.segmenter applies to affordance=external only, not affordance={cfg.affordance.source}")
-    source = build_affordance_source(cfg.affordance.source, cfg.affordance.mask_key, cfg.affordance.segmenter)
+    source = build_affordance_source(cfg.affordance)
     n_patches = spec.num_patches
     if cfg.pooling.name == "topk_st" and source.conditions_action and not 1 <= cfg.pooling.k <= n_patches:
         raise ConfigError(

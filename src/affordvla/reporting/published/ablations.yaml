@@ -84,7 +84,9 @@ ablations:
   integration_cpu:
     # derived: the integration table's rows that run on CPU (the external row needs a frozen external
     # segmenter's masks in sim too) plus dense soft pooling from the pooling table, ours last
-    title: Affordance integration on the built-in task (CPU reproduction)
+    # one table for every CPU preset (pick_cube, LIBERO-Spatial, LIBERO-Object): the caption names the
+    # preset and its sim
+    title: Affordance integration at CPU scale
     label: tab:ablation_affordance_integration_cpu
     first_column: Integration Strategy
     properties: [Explicit Aff., Internal Head, Differentiable]
