@@ -235,10 +235,10 @@ class Job:
 
 #: keys a finished run's config may differ in and still be the job's run: where the run and its
 #: data live (a copied run, a relative or absolute data root; the data's identity is its fingerprint,
-#: which fit checks), its name, what it logs and reports, and how often the sim callback ran before
-#: the final checkpoint (whose result is the one collected)
-SAME_RUN_KEYS = ("run_dir", "name", "trainer.enable_progress_bar", "data.sources.*.root", "logger", "report",
-                 "callbacks.sim_eval.every_n_steps")
+#: which fit checks), its name, the scale's prose, what it logs and reports, and how often the sim
+#: callback ran before the final checkpoint (whose result is the one collected)
+SAME_RUN_KEYS = ("run_dir", "name", "scale.description", "scale.fallback", "trainer.enable_progress_bar",
+                 "data.sources.*.root", "logger", "report", "callbacks.sim_eval.every_n_steps")
 
 
 def stale_reason(changes: Sequence[str], show: int = 4) -> str:
@@ -436,6 +436,7 @@ class Runner:
             return res
         if job.run_dir.exists():
             shutil.rmtree(job.run_dir)
+        self.s._changes.pop(job.run_dir, None)  # the retrained run has the current config
         job.run_dir.mkdir(parents=True)
         cmd = self.s.fit_command(job)
         log_path = job.run_dir / "ablate_fit.log"
