@@ -55,7 +55,7 @@ from affordvla import cli
 from affordvla.errors import ConfigError
 from affordvla.reporting.figures import ablation_figure
 from affordvla.reporting.tables import ABLATIONS, SeedResult, ablation_table
-from affordvla.training.resume_check import covered, flatten
+from affordvla.training.resume_check import changed_values, covered
 from affordvla.utils.io import atomic_write_text
 from affordvla.utils.proc import run_logged, tail
 
@@ -227,10 +227,10 @@ class Job:
         from affordvla.config.store import compose_config
 
         i = list(fit_command).index("affordvla.fit") + 1
-        now = flatten(OmegaConf.to_container(compose_config(list(fit_command)[i:]), resolve=True))
-        trained = flatten(OmegaConf.to_container(OmegaConf.load(stored_path), resolve=True))
-        return [f"{k}: {_short(trained[k])} -> {_short(now[k])}" for k in sorted(set(now) & set(trained))
-                if trained[k] != now[k] and not covered(k, SAME_RUN_KEYS)]
+        now = OmegaConf.to_container(compose_config(list(fit_command)[i:]), resolve=True)
+        trained = OmegaConf.to_container(OmegaConf.load(stored_path), resolve=True)
+        return [f"{k}: {_short(was)} -> {_short(new)}" for k, was, new in changed_values(trained, now)
+                if not covered(k, SAME_RUN_KEYS)]
 
 
 #: keys a finished run's config may differ in and still be the job's run: where the run and its

@@ -55,15 +55,19 @@ def _fmt(v: Any) -> str:
     return text if len(text) <= 80 else text[:77] + "..."
 
 
-def config_differences(stored: dict, current: dict, allowed: Sequence[str] = ()) -> tuple[list[str], list[str]]:
-    """(refused, accepted) lines ``key: stored -> current`` for every key whose value differs; keys
-    one side lacks (a config written by another version) are not compared."""
+def changed_values(stored: dict, current: dict) -> list[tuple[str, Any, Any]]:
+    """(dotted key, stored value, current value) for every leaf whose value differs, sorted by key;
+    keys one side lacks (a config written by another version) are not compared."""
     a, b = flatten(stored), flatten(current)
+    return [(key, a[key], b[key]) for key in sorted(set(a) & set(b)) if a[key] != b[key]]
+
+
+def config_differences(stored: dict, current: dict, allowed: Sequence[str] = ()) -> tuple[list[str], list[str]]:
+    """(refused, accepted) lines ``key: stored -> current`` for every key whose value differs
+    (:func:`changed_values`)."""
     refused, accepted = [], []
-    for key in sorted(set(a) & set(b)):
-        if a[key] == b[key]:
-            continue
-        line = f"{key}: {_fmt(a[key])} in the checkpoint, {_fmt(b[key])} now"
+    for key, was, now in changed_values(stored, current):
+        line = f"{key}: {_fmt(was)} in the checkpoint, {_fmt(now)} now"
         (accepted if covered(key, (*RESUMABLE_KEYS, *allowed)) else refused).append(line)
     return refused, accepted
 
