@@ -38,7 +38,6 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402
 
@@ -221,7 +220,8 @@ def main(argv=None) -> int:
     result = {
         "benchmark": "train_throughput", "date": _dt.datetime.now().isoformat(timespec="seconds"),
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-                    "torch": torch.__version__, "python": platform.python_version()},
+                    "torch": torch.__version__, "python": platform.python_version(),
+                    "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(unset: libgomp spins, then sleeps)")},
         "dataset": str(dataset), "frames": len(base.dm._datasets()[0][0]), "batch_size": base.batch_size,
         "rounds": args.rounds, "steps_per_round": args.steps, "variants": rows,
         "profile_variant": prof_v.name, "profile_ms": profile, "profile_sum_ms": round(sum(profile.values()), 1),

@@ -15,6 +15,7 @@ from PIL import Image
 
 from affordvla.errors import ConfigError
 from affordvla.training.checks import check_fit_config
+from affordvla.data.batch import Collated, collate_batch
 from affordvla.data.datamodule import build_datamodule
 from affordvla.data.lerobot import DatasetFormatError, LeRobotReader, LeRobotWriter, add_string_columns
 from affordvla.data.lerobot.samples import split_episodes
@@ -341,9 +342,42 @@ def test_memory_cache_serves_exactly_the_decoded_items(compose, dataset, image_s
     assert all(ds.cached for ds in ctr + cva) and not any(ds.cached for ds in ptr + pva)
     for p, c in zip(ptr + pva, ctr + cva):
         _assert_items_equal(_all_items(p), _all_items(c))
-    # the loader's batches are the same too (same sampler order)
+    # the loader's batches are the same too (same sampler order), every key: the cached loader
+    # gathers each batch whole (__getitems__), the plain one collates the samples one by one
+    n = 0
     for bp, bc in zip(plain.train_dataloader(), cached.train_dataloader()):
-        assert torch.equal(bp["images"], bc["images"]) and torch.equal(bp["masks"], bc["masks"])
+        _assert_items_equal([bp], [bc])
+        n += 1
+    assert n == len(plain.train_dataloader()) > 0
+
+
+def _batch_from_items(ds, indices):
+    return collate_batch([ds[i] for i in indices])
+
+
+@pytest.mark.parametrize("chunk", [1, 4, 30])
+def test_cached_batches_gathered_whole_equal_the_collated_samples(compose, dataset, chunk):
+    """__getitems__ on the cache: any indices (repeats, episode ends whose chunks are padded with
+    the last action, a chunk longer than an episode) give exactly the collated samples' batch."""
+    cfg = compose(*lerobot_overrides(dataset), "data.cache=memory", f"action_head.chunk_size={chunk}")
+    dm = build_datamodule(cfg.data, cfg.action_head)
+    train, val = dm._datasets()
+    ds = train[0]
+    assert ds.cached
+    ends = [i for i in range(len(ds)) if ds.episode_end[i] - ds.rows[i] <= chunk]  # chunks that are padded
+    indices = [0, len(ds) - 1, *ends[:5], 3, 3, *np.random.default_rng(0).permutation(len(ds))[:7].tolist()]
+    got = ds.__getitems__(indices)
+    assert len(got) == 1 and isinstance(got[0], Collated)
+    _assert_items_equal([collate_batch(got)], [_batch_from_items(ds, indices)])
+    assert bool((~collate_batch(got)["action_mask"]).any()) == (chunk > 1)
+    # in torch's own 64-byte-aligned memory, as stacked samples are (a GEMM may round differently on
+    # a differently aligned input: numpy-backed tensors changed the training run's weights)
+    assert all(t.data_ptr() % 64 == 0 for t in got[0].values() if isinstance(t, torch.Tensor))
+    with pytest.raises(IndexError, match="out of range"):
+        ds.__getitems__([0, len(ds)])
+    # uncached: the samples one by one, collated as before
+    plain = build_datamodule(compose(*lerobot_overrides(dataset)).data, cfg.action_head)._datasets()[0][0]
+    assert not plain.cached and len(plain.__getitems__([0, 1])) == 2
 
 
 def test_memory_cache_over_budget_decodes_per_sample(compose, dataset, caplog):

@@ -10,7 +10,7 @@ import torch
 
 from affordvla.models.build import build_backbone
 from affordvla.config.store import compose_config
-from affordvla.models.fused_vision import fuse_vision_encoder, is_fused
+from affordvla.models.fused_vision import _reads_precomputed_grid_tensors, equal_size_images, fuse_vision_encoder, is_fused
 
 
 def _backbones():
@@ -18,7 +18,8 @@ def _backbones():
     torch.manual_seed(0)
     stock = build_backbone(cfg, num_aff_queries=4)
     fused = copy.deepcopy(stock)
-    assert fuse_vision_encoder(fused.visual) == cfg.backbone.vision_depth + 1  # every attention + the patch embed
+    # every attention + the patch embed (+ the encoder's own forward, where transformers reads precomputed grid tensors)
+    assert fuse_vision_encoder(fused.visual) == cfg.backbone.vision_depth + 1 + int(_reads_precomputed_grid_tensors())
     assert is_fused(fused.visual) and not is_fused(stock.visual)
     assert fuse_vision_encoder(fused.visual) == 0  # idempotent
     return stock, fused
@@ -125,3 +126,57 @@ def test_unequal_images_fall_back_to_transformers():
 def test_config_switch(fused_flag):
     cfg = compose_config(["backbone=tiny", f"backbone.fused_vision={str(fused_flag).lower()}"])
     assert is_fused(build_backbone(cfg, num_aff_queries=4).visual) is fused_flag
+
+
+def test_grid_tensors_are_built_once_per_grid_with_transformers_values(monkeypatch):
+    """Told the grid (as the backbone tells it), the encoder takes its interpolation taps, rotary
+    position ids and cu_seqlens from a per-(count, grid, device) cache: built once by transformers'
+    own functions, the same values every forward builds, so outputs and gradients are bit for bit
+    those of an encoder that rebuilds them; another grid or count builds its own."""
+    if not _reads_precomputed_grid_tensors():
+        pytest.skip("this transformers' vision forward reads no precomputed grid tensors")
+    from transformers.models.qwen3_vl import modeling_qwen3_vl as q
+
+    _, fused = _backbones()
+    visual = fused.visual
+    images = torch.randint(0, 256, (3, 2, 3, 64, 96), dtype=torch.uint8, generator=torch.Generator().manual_seed(2))
+    pixels, grid = _pixels(fused, images)
+    calls = {"n": 0}
+    real = q.get_vision_position_ids
+
+    def counting(*args, **kwargs):
+        if (kwargs.get("kwargs") or {}).get("position_ids") is None:  # computed, not handed over
+            calls["n"] += 1
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(q, "get_vision_position_ids", counting)
+
+    def run(**told):
+        visual.zero_grad()
+        x = pixels.clone().requires_grad_()
+        if told:
+            with equal_size_images(visual, **told):
+                out = visual(x, grid_thw=grid).last_hidden_state
+        else:
+            out = visual(x, grid_thw=grid).last_hidden_state
+        out.square().mean().backward()
+        return out.detach(), x.grad, {n: p.grad.clone() for n, p in visual.named_parameters() if p.grad is not None}
+
+    ref_out, ref_dx, ref_g = run()
+    assert calls["n"] == 1 and not visual._affordvla_fused_state.precomputed  # not told: rebuilt in the forward
+    for _ in range(2):
+        out, dx, g = run(count=6, grid=fused.vision.grid)
+        assert torch.equal(out, ref_out) and torch.equal(dx, ref_dx)
+        assert g.keys() == ref_g.keys() and all(torch.equal(g[k], ref_g[k]) for k in g)
+    assert calls["n"] == 2  # built once for both told forwards
+    cached = visual._affordvla_fused_state.precomputed[(6, tuple(fused.vision.grid), pixels.device)]
+    expected = q.get_vision_position_ids(grid, visual.spatial_merge_size)
+    assert torch.equal(cached["position_ids"], expected)
+    # another image count (a smaller last batch): its own entry, the same result as rebuilding
+    four, grid4 = _pixels(fused, images[:2])
+    with torch.no_grad():
+        rebuilt = visual(four, grid_thw=grid4).last_hidden_state
+        with equal_size_images(visual, 4, fused.vision.grid):
+            reused = visual(four, grid_thw=grid4).last_hidden_state
+    assert torch.equal(reused, rebuilt) and len(visual._affordvla_fused_state.precomputed) == 2
+    assert visual._affordvla_fused_state.grid is None  # reset on leaving the block

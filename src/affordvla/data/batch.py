@@ -7,6 +7,11 @@ from typing import Any
 import torch
 
 
+class Collated(dict):
+    """A batch a dataset gathered whole (its ``__getitems__``); :func:`collate_batch` passes it
+    through unchanged."""
+
+
 def collate_batch(samples: list[dict[str, Any]]) -> dict[str, Any]:
     """Stack a list of sample dicts into one batch dict.
 
@@ -21,6 +26,11 @@ def collate_batch(samples: list[dict[str, Any]]) -> dict[str, Any]:
     """
     if not samples:
         raise ValueError("collate_batch needs at least one sample")
+    if isinstance(samples[0], Collated):
+        if len(samples) != 1:
+            raise ValueError(f"collate_batch got {len(samples)} items, the first an already collated batch: "
+                             "a dataset's __getitems__ returns one Collated batch or the samples one by one")
+        return dict(samples[0])
     keys = list(samples[0])
     key_set = set(keys)
     for i, sample in enumerate(samples[1:], start=1):

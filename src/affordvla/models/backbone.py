@@ -241,6 +241,14 @@ class Qwen3VLBackbone(nn.Module):
             ids = self._token_cache[text] = list(self.tokenizer(text, add_special_tokens=False).input_ids)
         return ids
 
+    def pixel_values(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``[M, 3, H, W]`` images -> the vision encoder's (``pixel_values``, ``grid_thw``): resized,
+        normalised, each repeated over the temporal patch and cut into merge-window-ordered patch
+        rows. Its own method so that ``trainer.compile`` (part ``vision``) fuses these elementwise
+        steps and the patch permutation into one kernel (the same values, bit for bit)."""
+        pixels = preprocess_images(images, self.vision).to(self.visual.dtype)
+        return patchify(pixels, self.vision)
+
     def forward(self, images: torch.Tensor, instructions: Sequence[str]) -> BackboneOutput:
         """``images`` [B, V, 3, H, W] uint8 or float in [0, 1]; ``instructions`` B strings."""
         if images.ndim != 5 or images.shape[1] != self.num_views:
@@ -249,14 +257,13 @@ class Qwen3VLBackbone(nn.Module):
         if len(instructions) != b:
             raise ValueError(f"got {len(instructions)} instructions for a batch of {b}")
         device = images.device
-        pixels = preprocess_images(images.flatten(0, 1), self.vision).to(self.visual.dtype)
-        pixel_values, grid_thw = patchify(pixels, self.vision)
+        pixel_values, grid_thw = self.pixel_values(images.flatten(0, 1))
         # ids, mask and M-RoPE positions are made on the host (transformers' get_rope_index loops
         # over rows with .tolist(): on device tensors, a sync per row) and copied over once
         cpu = torch.device("cpu")
         ids_cpu, mask_cpu, lengths = self.build_input_ids(instructions, cpu, return_lengths=True)
         patch = self.vision.patch_size
-        grid_cpu = torch.tensor([[1, pixels.shape[-2] // patch, pixels.shape[-1] // patch]] * (b * v), dtype=torch.long)
+        grid_cpu = torch.tensor([[1, *self.vision.grid]] * (b * v), dtype=torch.long)
         position_ids = self._rope_positions(ids_cpu, mask_cpu, (ids_cpu == self.ids[IMAGE_PAD]).int(), grid_cpu, v)
         input_ids, attention_mask = ids_cpu.to(device, non_blocking=True), mask_cpu.to(device, non_blocking=True)
         position_ids = position_ids.to(device, non_blocking=True)
@@ -273,7 +280,8 @@ class Qwen3VLBackbone(nn.Module):
         # One pass: the model runs the vision encoder itself and returns its pre-merger output.
         # With inputs_embeds, transformers finds the image slots by matching the <|image_pad|>
         # embedding row and checks that their count equals the number of image features.
-        with equal_size_images(self.visual, b * v):  # one resolution per batch: no device read per layer
+        # one resolution per batch: no device read per layer, the grid tensors built once
+        with equal_size_images(self.visual, b * v, self.vision.grid):
             out = self.model.model(
                 inputs_embeds=embeds,
                 attention_mask=attention_mask,

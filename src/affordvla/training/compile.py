@@ -7,7 +7,8 @@ model, and a checkpoint trained compiled serves eagerly. Parts (:data:`PARTS`):
 * ``action_head``: the flow-matching DiT network (``_velocity``: training and Euler sampling alike;
   the draws of noise and time stay eager). On the tiny CPU model most small kernels are here.
 * ``language_model``: every decoder layer of the VLM's language model.
-* ``vision``: every block of the vision encoder.
+* ``vision``: every block of the vision encoder, and the image preprocessing before it
+  (normalise + patchify: one fused kernel instead of a 9-d strided copy; the same values).
 * ``affordance_head``: the two-way affordance decoder.
 
 Compiled code runs only where autograd records (training steps); validation, sampling and
@@ -40,7 +41,7 @@ from affordvla.config.schema import COMPILE_MODES, COMPILE_PARTS
 PARTS: Dict[str, Callable[[nn.Module], List[Tuple[nn.Module, str]]]] = {
     "action_head": lambda p: [(p.action_head, "_velocity")],
     "language_model": lambda p: [(m, "forward") for m in p.backbone.language_model.layers],
-    "vision": lambda p: [(m, "forward") for m in p.backbone.visual.blocks],
+    "vision": lambda p: [(p.backbone, "pixel_values"), *((m, "forward") for m in p.backbone.visual.blocks)],
     "affordance_head": lambda p: [] if p.affordance_head is None else [(p.affordance_head, "forward")],
 }
 assert tuple(PARTS) == COMPILE_PARTS, "affordvla.config.schema.COMPILE_PARTS names the parts PARTS builds"

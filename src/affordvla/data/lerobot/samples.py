@@ -24,6 +24,7 @@ from torch.utils.data import Dataset
 
 from affordvla.config.schema import DatasetSourceConfig, ModalityConfig
 from affordvla.data.lerobot import DatasetFormatError, DatasetFrameError, LeRobotReader, VideoDecoder
+from affordvla.data.batch import Collated
 from affordvla.data.normalize import stats_from_arrays
 from affordvla.utils.masks import faint_pixels, mask_from_image, read_mask
 
@@ -477,6 +478,42 @@ class LeRobotChunkDataset(Dataset):
                 log.warning("skipped a frame that failed to decode (%d so far; data.max_bad_frames=%d): %s",
                             n, self.max_bad_frames, exc)
         raise DatasetFormatError(f"{self.reader.root}: no sample of this split could be read")
+
+    def __getitems__(self, indices: Sequence[int]) -> list:
+        """A whole batch at once (torch's DataLoader calls this instead of one ``__getitem__`` per
+        sample). From the in-memory cache it is gathered with one index per tensor, already
+        collated (:class:`~affordvla.data.batch.Collated`), with exactly the values that collating
+        the samples one by one gives (a test compares them); uncached, the samples one by one."""
+        cache = getattr(self, "_cache", None)
+        if cache is None or not len(indices):
+            return [self[i] for i in indices]
+        idx = np.asarray(indices, dtype=np.int64)
+        if idx.min() < 0 or idx.max() >= len(self):
+            raise IndexError(f"sample indices {idx.min()}..{idx.max()} out of range for {len(self)} samples")
+        t_idx = torch.from_numpy(idx)
+        rows, ends = self.rows[idx], self.episode_end[idx]
+        # each chunk's rows, the last real row repeated past the episode's end (as _item pads)
+        steps = np.arange(self.chunk_size)
+        last = np.minimum(rows + self.chunk_size, ends)
+        chunk_rows = np.minimum(rows[:, None] + steps[None], (last - 1)[:, None])
+        batch = {
+            "images": cache["images"].index_select(0, t_idx),
+            "instruction": [self.reader.task_of(int(r)) for r in rows],
+            # torch.tensor copies into torch's own (64-byte aligned) memory, as collating does: a
+            # GEMM may round differently on a differently aligned input, and the batch must be the same
+            "state": torch.tensor(self.state[rows]),
+            "actions": torch.tensor(self.action[chunk_rows]),
+            "action_mask": torch.tensor(steps[None] < (last - rows)[:, None]),
+            "index": torch.tensor(rows, dtype=torch.int64),
+        }
+        if self.mask_keys:
+            valid = torch.ones((len(idx), len(self.views)), dtype=torch.bool)
+            for key in self.mask_keys:
+                column = self.modality.masks[key]
+                batch[key] = cache["masks"][column].index_select(0, t_idx).float()
+                valid &= cache["valid"][column].index_select(0, t_idx)
+            batch["mask_valid"] = valid
+        return [Collated(batch)]
 
     def _item(self, i: int) -> dict:
         row = int(self.rows[i])
