@@ -74,8 +74,8 @@ VARIANTS = {
              "trainer.compile=[action_head,language_model]", "trainer.precision=bf16-mixed"],
     "bf16_eager": ["data.cache=memory", "backbone.fused_vision=true", *_EAGER, "trainer.precision=bf16-mixed"],
 }
-#: the variants a plain run measures (all: --variants before cache fused after foreach compile_head compiled)
-DEFAULT_VARIANTS = ["before", "after", "foreach", "compile_head", "compiled"]
+#: the variants a plain run measures: the baseline, issue 12's cache + fused vision, and the demo's settings (others: --variants)
+DEFAULT_VARIANTS = ["before", "after", "compiled_all"]
 
 
 class Variant:
