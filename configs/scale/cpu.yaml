@@ -3,7 +3,7 @@
 # random-init Qwen3-VL trains 2,500 steps (batch 32, frames decoded once into memory) on 100
 # recorded expert episodes of the built-in pick_cube task (data/pick_cube, recorded by the first
 # run, reused by fingerprint), and its final checkpoint is evaluated on 50 held-out sim episodes.
-# ~11-12 min per run on 2 cores (make demo from a fresh clone, set-up and recording included: ~14 min).
+# ~7 min per run on 2 cores (make demo from a fresh clone, set-up and recording included: ~10 min).
 #   python -m affordvla.fit experiment=ablation_pooling_soft scale=cpu
 #   python -m affordvla.ablate table=integration_cpu preset=cpu seeds=[0,1]    (make reproduce-cpu)
 defaults:
@@ -16,7 +16,7 @@ defaults:
 
 scale:
   name: cpu
-  description: the demo's settings on CPU (tiny model, 100 pick_cube episodes, 2500 steps with a weight EMA, 50 sim episodes); ~12 min
+  description: the demo's settings on CPU (tiny model, 100 pick_cube episodes, 2500 steps with a weight EMA, 50 sim episodes); ~7 min
   # The paper's stage 1 freezes a pretrained VLM; this VLM starts from random weights, so stage 1
   # trains it with the affordance head on the mask loss (action head and W_aff still frozen).
   stage1:

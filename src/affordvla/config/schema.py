@@ -109,8 +109,9 @@ class BackboneConfig:
     image: ImageConfig = field(default_factory=ImageConfig)
     #: attention kernel
     attn_implementation: str = option("sdpa", choices=ATTN_IMPLEMENTATIONS)
-    #: one batched attention call for same-size images and a matmul patch embedding in the vision
-    #: encoder (same weights and maths; affordvla.models.fused_vision); false: transformers' own
+    #: one batched attention call for same-size images, a matmul patch embedding and grid tensors
+    #: built once per image size in the vision encoder (same weights and maths;
+    #: affordvla.models.fused_vision); false: transformers' own
     fused_vision: bool = True
     #: parameter dtype of the backbone
     dtype: str = option("float32", choices=BACKBONE_DTYPES)
@@ -316,7 +317,8 @@ class DatasetSourceConfig:
     mask_root: Optional[str] = None  # mask root of this dataset (null: <root>/affordance_masks)
 
 
-#: data.cache: ``none`` (decode per sample) or ``memory`` (decode once at start-up)
+#: data.cache: ``none`` (decode per sample) or ``memory`` (decode once at start-up; a batch is then
+#: gathered whole, one index per tensor)
 DATA_CACHES = ("none", "memory")
 
 
