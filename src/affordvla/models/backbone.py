@@ -262,7 +262,6 @@ class Qwen3VLBackbone(nn.Module):
         # over rows with .tolist(): on device tensors, a sync per row) and copied over once
         cpu = torch.device("cpu")
         ids_cpu, mask_cpu, lengths = self.build_input_ids(instructions, cpu, return_lengths=True)
-        patch = self.vision.patch_size
         grid_cpu = torch.tensor([[1, *self.vision.grid]] * (b * v), dtype=torch.long)
         position_ids = self._rope_positions(ids_cpu, mask_cpu, (ids_cpu == self.ids[IMAGE_PAD]).int(), grid_cpu, v)
         input_ids, attention_mask = ids_cpu.to(device, non_blocking=True), mask_cpu.to(device, non_blocking=True)

@@ -20,7 +20,7 @@ cost far more than their arithmetic on a CPU (and, less so, on a GPU without Fla
   forward through the precomputed-tensor keys it reads (``transformers.vision_utils``), so the
   values are the ones it would compute. Releases whose forward reads no such keys are left as they are.
 
-:func:`fuse_vision_encoder` swaps the two ``forward`` methods of a built model in place. No
+:func:`fuse_vision_encoder` swaps these ``forward`` methods of a built model in place. No
 parameter, buffer or state-dict key changes, so checkpoints are interchangeable both ways, and
 the unequal-length case (or FlashAttention, already fused) falls back to transformers' own code.
 """
@@ -28,6 +28,7 @@ the unequal-length case (or FlashAttention, already fused) falls back to transfo
 from __future__ import annotations
 
 import contextlib
+import functools
 import inspect
 import types
 
@@ -84,6 +85,7 @@ _GRID_KEYS = ("interp_indices", "interp_weights", "position_ids", "cu_seqlens", 
 _MAX_PRECOMPUTED = 8
 
 
+@functools.lru_cache(maxsize=None)
 def _reads_precomputed_grid_tensors() -> bool:
     """Whether this transformers' vision forward takes its grid tensors from its kwargs (5.2x: the
     ``get_vision_*(..., kwargs=kwargs)`` helpers); older releases compute them in methods of their own."""
@@ -161,8 +163,9 @@ def _make_attention_forward(original):
 
 
 def fuse_vision_encoder(visual: nn.Module) -> int:
-    """Swap the fused forwards into every vision attention and the patch embedding of ``visual``
-    (a ``Qwen3VLVisionModel``). Idempotent; returns the number of modules changed."""
+    """Swap the fused forwards into every vision attention, the patch embedding and (where this
+    transformers reads precomputed grid tensors) the encoder itself of ``visual`` (a
+    ``Qwen3VLVisionModel``). Idempotent; returns the number of modules changed."""
     changed = 0
     state = getattr(visual, _STATE_ATTR, None) or _FusedState()
     setattr(visual, _STATE_ATTR, state)
