@@ -351,24 +351,19 @@ def test_memory_cache_serves_exactly_the_decoded_items(compose, dataset, image_s
     assert n == len(plain.train_dataloader()) > 0
 
 
-def _batch_from_items(ds, indices):
-    return collate_batch([ds[i] for i in indices])
-
-
 @pytest.mark.parametrize("chunk", [1, 4, 30])
 def test_cached_batches_gathered_whole_equal_the_collated_samples(compose, dataset, chunk):
     """__getitems__ on the cache: any indices (repeats, episode ends whose chunks are padded with
     the last action, a chunk longer than an episode) give exactly the collated samples' batch."""
     cfg = compose(*lerobot_overrides(dataset), "data.cache=memory", f"action_head.chunk_size={chunk}")
     dm = build_datamodule(cfg.data, cfg.action_head)
-    train, val = dm._datasets()
-    ds = train[0]
+    ds = dm._datasets()[0][0]
     assert ds.cached
     ends = [i for i in range(len(ds)) if ds.episode_end[i] - ds.rows[i] <= chunk]  # chunks that are padded
     indices = [0, len(ds) - 1, *ends[:5], 3, 3, *np.random.default_rng(0).permutation(len(ds))[:7].tolist()]
     got = ds.__getitems__(indices)
     assert len(got) == 1 and isinstance(got[0], Collated)
-    _assert_items_equal([collate_batch(got)], [_batch_from_items(ds, indices)])
+    _assert_items_equal([collate_batch(got)], [collate_batch([ds[i] for i in indices])])
     assert bool((~collate_batch(got)["action_mask"]).any()) == (chunk > 1)
     # in torch's own 64-byte-aligned memory, as stacked samples are (a GEMM may round differently on
     # a differently aligned input: numpy-backed tensors changed the training run's weights)

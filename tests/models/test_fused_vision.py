@@ -71,9 +71,7 @@ def test_fused_attention_makes_one_sdpa_call_per_layer(monkeypatch):
 
 
 def _pixels(bb, images):
-    from affordvla.models.vision_input import patchify, preprocess_images
-
-    return patchify(preprocess_images(images.flatten(0, 1), bb.vision), bb.vision)
+    return bb.pixel_values(images.flatten(0, 1))
 
 
 def test_images_known_equal_on_the_host_read_nothing_back_from_the_device():
