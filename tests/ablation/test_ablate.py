@@ -266,7 +266,7 @@ def test_presets_produce_valid_configs_for_every_row_of_every_table(tmp_path, mo
             table = next(k for k, t in T.ABLATIONS.items() if exp in t.experiments)
             cfg_args = A.parse_args([f"table={table}", f"preset={name}", f"runs_dir={tmp_path}", f"rows=[{exp}]"])
             for job in A.jobs_for(cfg_args):
-                cfg = compose_config(s.fit_command(job)[3:])
+                cfg = compose_config(s.fit_overrides(job))
                 schedule = check_fit_config(cfg)
                 assert cfg.run_dir == str(job.run_dir) and cfg.name == job.experiment
                 if cfg.affordance.source == "none":

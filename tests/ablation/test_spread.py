@@ -160,7 +160,7 @@ def test_a_run_trained_with_another_config_is_stale_not_collected(tmp_path, caps
 
     cfg = spread.parse_args([f"runs_dir={tmp_path}", "seeds=[0]", "kernels=[default]", "probe=false"])
     run = spread.plan(cfg)[0]
-    composed = compose_config(spread.fit_command(cfg, run)[3:])
+    composed = compose_config(spread.fit_overrides(cfg, run))
     # as fit writes it, from another folder (a copied run) and with an absolute data root
     composed.run_dir, composed.trainer.enable_progress_bar = "/elsewhere/run", True
     composed.data.sources[0].root = "/abs/data/pick_cube"

@@ -55,7 +55,7 @@ from affordvla import cli
 from affordvla.errors import ConfigError
 from affordvla.reporting.figures import ablation_figure
 from affordvla.reporting.tables import ABLATIONS, SeedResult, ablation_table
-from affordvla.training.resume_check import changed_values, covered
+from affordvla.training.resume_check import changed_values, covered, short_repr
 from affordvla.utils.io import atomic_write_text
 from affordvla.utils.proc import run_logged, tail
 
@@ -197,6 +197,11 @@ def parse_args(argv: Sequence[str]) -> AblateConfig:
     return cfg
 
 
+def fit_argv(overrides: Sequence[str]) -> list[str]:
+    """``python -m affordvla.fit OVERRIDES...`` in this interpreter."""
+    return [sys.executable, "-m", "affordvla.fit", *overrides]
+
+
 def preset_overrides(preset: PresetConfig, experiment: str) -> list[str]:
     """The preset's fit overrides for one row: its scale, every row's extras, the row's own."""
     return [*([f"scale={preset.scale}"] if preset.scale else []), *preset.fit, *preset.rows.get(experiment, [])]
@@ -208,15 +213,23 @@ class Job:
     experiment: str
     seed: int
     run_dir: Path
+    #: how the finished run's config differs from the job's (:meth:`stale`); None: not compared yet
+    changes: Optional[List[str]] = field(default=None, compare=False, repr=False)
 
     @property
     def finished(self) -> bool:
         # last.ckpt is a folder under DeepSpeed
         return (self.run_dir / "metrics.json").is_file() and (self.run_dir / "checkpoints" / "last.ckpt").exists()
 
-    def config_changes(self, fit_command: Sequence[str]) -> list[str]:
+    def stale(self, overrides: Sequence[str]) -> list[str]:
+        """:meth:`config_changes`, compared once per job (``changes``; [] for an unfinished run)."""
+        if self.changes is None:
+            self.changes = self.config_changes(overrides) if self.finished else []
+        return self.changes
+
+    def config_changes(self, overrides: Sequence[str]) -> list[str]:
         """``key: trained -> now`` for each key of this finished run's resolved config
-        (``<run_dir>/config.yaml``) that differs from what ``fit_command`` composes to now: a YAML
+        (``<run_dir>/config.yaml``) that differs from what the fit ``overrides`` compose to now: a YAML
         file, a schema default or an override changed since the run trained, so its result is not
         this job's. Keys in :data:`SAME_RUN_KEYS` and keys only one side has (a config written by
         another version) are not compared; a run without ``config.yaml`` gives []."""
@@ -226,10 +239,9 @@ class Job:
         # lazy: config.store imports Hydra (+80 ms), which `ablate --help` and a bad key answer without
         from affordvla.config.store import compose_config
 
-        i = list(fit_command).index("affordvla.fit") + 1
-        now = OmegaConf.to_container(compose_config(list(fit_command)[i:]), resolve=True)
+        now = OmegaConf.to_container(compose_config(list(overrides)), resolve=True)
         trained = OmegaConf.to_container(OmegaConf.load(stored_path), resolve=True)
-        return [f"{k}: {_short(was)} -> {_short(new)}" for k, was, new in changed_values(trained, now)
+        return [f"{k}: {short_repr(was, 60)} -> {short_repr(new, 60)}" for k, was, new in changed_values(trained, now)
                 if not covered(k, SAME_RUN_KEYS)]
 
 
@@ -247,11 +259,6 @@ def stale_reason(changes: Sequence[str], show: int = 4) -> str:
     return f"trained with another config ({'; '.join(changes[:show])}{more})"
 
 
-def _short(v: Any) -> str:
-    text = repr(v)
-    return text if len(text) <= 60 else text[:57] + "..."
-
-
 @dataclass
 class Settings:
     cfg: AblateConfig
@@ -259,27 +266,25 @@ class Settings:
     preset_name: str
     trials: int
     workers: int
-    _changes: Dict[Path, list[str]] = field(default_factory=dict, repr=False)
 
     @property
     def sim(self) -> str | None:
         return self.preset.sim
 
     def stale(self, job: Job) -> list[str]:
-        """How a finished run's config differs from this job's (:meth:`Job.config_changes`; [] for
-        an unfinished run, composed once per job)."""
-        if not job.finished:
-            return []
-        if job.run_dir not in self._changes:
-            self._changes[job.run_dir] = job.config_changes(self.fit_command(job))
-        return self._changes[job.run_dir]
+        """How a finished run's config differs from this job's (:meth:`Job.stale`)."""
+        return job.stale(self.fit_overrides(job))
 
     def done(self, job: Job) -> bool:
         """The job's run finished with the config it would train with now."""
         return job.finished and not self.stale(job)
 
     def fit_command(self, job: Job) -> list[str]:
-        cmd = [sys.executable, "-m", "affordvla.fit", f"experiment={job.experiment}", f"seed={job.seed}",
+        return fit_argv(self.fit_overrides(job))
+
+    def fit_overrides(self, job: Job) -> list[str]:
+        """The job's ``affordvla.fit`` arguments: its row, seed and folder, the preset's, the command's."""
+        cmd = [f"experiment={job.experiment}", f"seed={job.seed}",
                f"run_dir={job.run_dir}", *preset_overrides(self.preset, job.experiment),
                "trainer.enable_progress_bar=false"]  # the run's output goes to a log file
         if self.sim and self.preset.eval_in_fit:
@@ -322,7 +327,7 @@ def check_configs(settings: Settings, jobs: Sequence[Job]) -> None:
     from affordvla.config.store import compose_config
 
     for job in jobs:
-        overrides = settings.fit_command(job)[3:]
+        overrides = settings.fit_overrides(job)
         try:
             check_fit_config(compose_config(overrides))
         except ConfigError as exc:
@@ -436,7 +441,7 @@ class Runner:
             return res
         if job.run_dir.exists():
             shutil.rmtree(job.run_dir)
-        self.s._changes.pop(job.run_dir, None)  # the retrained run has the current config
+        job.changes = None  # the retrained run has the current config
         job.run_dir.mkdir(parents=True)
         cmd = self.s.fit_command(job)
         log_path = job.run_dir / "ablate_fit.log"

@@ -39,11 +39,12 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
 from affordvla import cli
-from affordvla.ablation.ablate import (LOG_TAIL_LINES, Job, _metrics, _read_json, _sim_from_result, callback_result,
+from affordvla.ablation.ablate import (LOG_TAIL_LINES, Job, fit_argv, _metrics, _read_json, _sim_from_result, callback_result,
                                        failure_reason, stale_reason)
 from affordvla.ablation.kernel_probe import KERNEL_SWITCHES
 from affordvla.errors import ConfigError
@@ -177,12 +178,14 @@ class Run:
     grasp_err_cm: Dict[str, float] = field(default_factory=dict)
     metrics: Dict[str, float] = field(default_factory=dict)
     phases: Dict[str, float] = field(default_factory=dict)
-    #: how the finished run's config differs from the one it would train with now (filled by stale)
-    changes: List[str] = field(default_factory=list)
-
-    @property
+    @cached_property
     def job(self) -> Job:
         return Job("spread", self.seed, self.run_dir)
+
+    @property
+    def changes(self) -> List[str]:
+        """How the finished run's config differs from the one it would train with now (filled by :func:`stale`)."""
+        return self.job.changes or []
 
     @property
     def rate(self) -> Optional[float]:
@@ -201,9 +204,14 @@ def plan(cfg: SpreadConfig) -> List[Run]:
     return [Run(k, s, root / k / f"seed{s}") for k in cfg.kernels for s in cfg.seeds]
 
 
+def fit_overrides(cfg: SpreadConfig, run: Run) -> List[str]:
+    """The run's ``affordvla.fit`` arguments."""
+    return [f"experiment={cfg.experiment}", f"seed={run.seed}", f"run_dir={run.run_dir}",
+            "trainer.enable_progress_bar=false", *cfg.overrides]
+
+
 def fit_command(cfg: SpreadConfig, run: Run) -> List[str]:
-    return [sys.executable, "-m", "affordvla.fit", f"experiment={cfg.experiment}", f"seed={run.seed}",
-            f"run_dir={run.run_dir}", "trainer.enable_progress_bar=false", *cfg.overrides]
+    return fit_argv(fit_overrides(cfg, run))
 
 
 def eval_settings(cfg: SpreadConfig) -> tuple[str, int]:
@@ -229,8 +237,8 @@ def eval_settings(cfg: SpreadConfig) -> tuple[str, int]:
 
 def stale(cfg: SpreadConfig, run: Run) -> Run:
     """Fill ``run.changes``: a finished run trained with another config than the one ``cfg`` composes
-    to now (a recipe changed since) is not this spread's run (:meth:`Job.config_changes`)."""
-    run.changes = run.job.config_changes(fit_command(cfg, run)) if run.job.finished else []
+    to now (a recipe changed since) is not this spread's run (:meth:`Job.stale`)."""
+    run.job.stale(fit_overrides(cfg, run))
     return run
 
 
@@ -267,6 +275,7 @@ def probe_kernels(cfg: SpreadConfig, log=print) -> Dict[str, dict]:
 def train(cfg: SpreadConfig, run: Run, log=print) -> None:
     if run.run_dir.exists():
         shutil.rmtree(run.run_dir)
+    run.job.changes = None  # the retrained run has the current config
     run.run_dir.mkdir(parents=True)
     cmd = fit_command(cfg, run)
     log_path = run.run_dir / "spread_fit.log"

@@ -156,18 +156,17 @@ class SyntheticAffordanceDataset(Dataset):
         object_size: tuple[float, float] = HALF_SIZE_RANGE,
         seed: int = 0,
     ) -> None:
-        if num_samples < 0:
-            raise ValueError(f"num_samples must be >= 0, got {num_samples}")
-        if image_size < 8:
-            raise ValueError(f"image_size must be >= 8, got {image_size}")
-        if num_views < 1:
-            raise ValueError(f"num_views must be >= 1, got {num_views}")
-        if chunk_size < 1:
-            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
-        if action_dim < 4:
-            raise ValueError(f"action_dim must be >= 4 (xyz deltas + gripper), got {action_dim}")
-        if state_dim < 4:
-            raise ValueError(f"state_dim must be >= 4 (xyz + gripper_open), got {state_dim}")
+        for name, value, least, why in (
+            ("num_samples", num_samples, 0, ""),
+            ("image_size", image_size, 8, ""),
+            ("num_views", num_views, 1, ""),
+            ("chunk_size", chunk_size, 1, ""),
+            ("action_dim", action_dim, 4, " (xyz deltas + gripper)"),
+            ("state_dim", state_dim, 4, " (xyz + gripper_open)"),
+            ("seed", seed, 0, ""),
+        ):
+            if value < least:
+                raise ValueError(f"{name} must be >= {least}{why}, got {value}")
         if not 1 <= num_objects <= MAX_OBJECTS:
             raise ValueError(f"num_objects must be in [1, {MAX_OBJECTS}], got {num_objects}")
         if not 0.0 <= episode_end_prob <= 1.0:
@@ -176,8 +175,6 @@ class SyntheticAffordanceDataset(Dataset):
         if not 0.02 <= lo <= hi <= 0.35:
             raise ValueError(f"object_size={list(object_size)} must satisfy 0.02 <= min <= max <= 0.35 (fraction of the image side)")
         self.object_size = (lo, hi)
-        if seed < 0:
-            raise ValueError(f"seed must be >= 0, got {seed}")
         self.num_samples = int(num_samples)
         self.image_size = int(image_size)
         self.num_views = int(num_views)

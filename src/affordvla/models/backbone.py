@@ -57,8 +57,34 @@ class BackboneOutput:
     grid: tuple[int, int]
 
 
+#: ``Qwen3VLConfig.text_config`` key -> the ``BackboneConfig`` field it is read from
+TEXT_CONFIG_FIELDS = {
+    "hidden_size": "text_hidden_size",
+    "intermediate_size": "text_intermediate_size",
+    "num_hidden_layers": "text_layers",
+    "num_attention_heads": "text_heads",
+    "num_key_value_heads": "text_kv_heads",
+    "head_dim": "text_head_dim",
+    "max_position_embeddings": "max_position_embeddings",
+    "tie_word_embeddings": "tie_word_embeddings",
+}
+#: ``Qwen3VLConfig.vision_config`` key -> the ``BackboneConfig`` field it is read from
+VISION_CONFIG_FIELDS = {
+    "depth": "vision_depth",
+    "hidden_size": "vision_hidden_size",
+    "intermediate_size": "vision_intermediate_size",
+    "num_heads": "vision_heads",
+    "out_hidden_size": "text_hidden_size",
+    "patch_size": "patch_size",
+    "spatial_merge_size": "spatial_merge_size",
+    "temporal_patch_size": "temporal_patch_size",
+    "num_position_embeddings": "num_position_embeddings",
+}
+
+
 def build_qwen3vl_config(arch: dict[str, Any], token_ids: dict[str, int], vocab_size: int) -> Qwen3VLConfig:
-    """A ``Qwen3VLConfig`` from the flat architecture fields of ``BackboneConfig``."""
+    """A ``Qwen3VLConfig`` from the flat architecture fields of ``BackboneConfig``
+    (:data:`TEXT_CONFIG_FIELDS`, :data:`VISION_CONFIG_FIELDS`, plus the rope and special tokens)."""
     head_dim = arch["text_head_dim"]
     mrope = list(arch["mrope_section"])
     if sum(mrope) != head_dim // 2:
@@ -67,33 +93,16 @@ def build_qwen3vl_config(arch: dict[str, Any], token_ids: dict[str, int], vocab_
     deepstack = list(arch["deepstack_visual_indexes"])
     if any(i < 0 or i >= depth for i in deepstack):
         raise ValueError(f"backbone.deepstack_visual_indexes={deepstack} must lie in [0, vision_depth={depth})")
-    text = dict(
+    text = {key: arch[name] for key, name in TEXT_CONFIG_FIELDS.items()}
+    text.update(
         vocab_size=vocab_size,
-        hidden_size=arch["text_hidden_size"],
-        intermediate_size=arch["text_intermediate_size"],
-        num_hidden_layers=arch["text_layers"],
-        num_attention_heads=arch["text_heads"],
-        num_key_value_heads=arch["text_kv_heads"],
-        head_dim=head_dim,
-        max_position_embeddings=arch["max_position_embeddings"],
         rope_parameters={"rope_type": "default", "rope_theta": arch["rope_theta"], "mrope_section": mrope, "mrope_interleaved": True},
         pad_token_id=token_ids["<|endoftext|>"],
         bos_token_id=token_ids["<|im_start|>"],
         eos_token_id=token_ids["<|im_end|>"],
-        tie_word_embeddings=arch["tie_word_embeddings"],
     )
-    vision = dict(
-        depth=depth,
-        hidden_size=arch["vision_hidden_size"],
-        intermediate_size=arch["vision_intermediate_size"],
-        num_heads=arch["vision_heads"],
-        out_hidden_size=arch["text_hidden_size"],
-        patch_size=arch["patch_size"],
-        spatial_merge_size=arch["spatial_merge_size"],
-        temporal_patch_size=arch["temporal_patch_size"],
-        num_position_embeddings=arch["num_position_embeddings"],
-        deepstack_visual_indexes=deepstack,
-    )
+    vision = {key: arch[name] for key, name in VISION_CONFIG_FIELDS.items()}
+    vision["deepstack_visual_indexes"] = deepstack
     return Qwen3VLConfig(
         text_config=text,
         vision_config=vision,

@@ -50,9 +50,10 @@ def covered(key: str, patterns: Iterable[str]) -> bool:
     return False
 
 
-def _fmt(v: Any) -> str:
+def short_repr(v: Any, limit: int = 80) -> str:
+    """``repr(v)``, cut to ``limit`` characters (ending in ``...``): a config value in one line."""
     text = repr(v)
-    return text if len(text) <= 80 else text[:77] + "..."
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def changed_values(stored: dict, current: dict) -> list[tuple[str, Any, Any]]:
@@ -67,7 +68,7 @@ def config_differences(stored: dict, current: dict, allowed: Sequence[str] = ())
     (:func:`changed_values`)."""
     refused, accepted = [], []
     for key, was, now in changed_values(stored, current):
-        line = f"{key}: {_fmt(was)} in the checkpoint, {_fmt(now)} now"
+        line = f"{key}: {short_repr(was)} in the checkpoint, {short_repr(now)} now"
         (accepted if covered(key, (*RESUMABLE_KEYS, *allowed)) else refused).append(line)
     return refused, accepted
 
@@ -125,4 +126,4 @@ def check_resume_data(stored_fp: str | None, current_fp: str, allowed: Sequence[
                   "the training data differs from the checkpoint's (re-recorded, converted or edited)")
 
 
-__all__ = ["check_resume_config", "check_resume_data", "config_differences", "flatten", "covered", "DATA_KEY"]
+__all__ = ["check_resume_config", "check_resume_data", "config_differences", "flatten", "covered", "changed_values", "short_repr", "DATA_KEY"]
