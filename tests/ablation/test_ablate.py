@@ -259,7 +259,10 @@ def test_presets_produce_valid_configs_for_every_row_of_every_table(tmp_path, mo
     # source and the external rows' extra overrides)
     rows = {"tiny": ["ablation_pooling_hard", "ablation_training_one_stage_gt", "ablation_no_affordance",
                      "ablation_external", "ablation_implicit"],
-            "paper": ["ablation_no_affordance", "ablation_afford_vla"]}
+            "paper": ["ablation_no_affordance", "ablation_afford_vla"],
+            # the LIBERO presets pass the sim's overrides (items holding '=') as one list value
+            "cpu_libero": ["ablation_no_affordance", "ablation_afford_vla"],
+            "cpu_libero_object": ["ablation_afford_vla"]}
     for name, experiments in rows.items():
         s = A.settings_from(A.parse_args(["table=pooling", f"preset={name}"]))
         for exp in experiments:
@@ -273,6 +276,11 @@ def test_presets_produce_valid_configs_for_every_row_of_every_table(tmp_path, mo
                     assert len(schedule.stages) == 1
                 if name == "paper" and len(schedule.stages) == 2:
                     assert (schedule.stages[0].length, schedule.stages[1].length) == (4000, 140000)
+                if name.startswith("cpu_libero"):
+                    suite = "libero_object" if name.endswith("object") else "libero_spatial"
+                    assert cfg.callbacks.sim_eval.sim == "libero" and cfg.callbacks.sim_eval.trials == 10
+                    assert list(cfg.callbacks.sim_eval.overrides) == [f"suite={suite}", "spec.renderer=fast",
+                                                                      "spec.camera_size=128"]
                 if name == "tiny":
                     assert cfg.record.enabled and cfg.data.name == "lerobot" and cfg.trainer.max_steps == 120
                     assert cfg.callbacks.sim_eval.enabled and cfg.callbacks.sim_eval.trials == 10

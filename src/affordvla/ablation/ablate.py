@@ -197,6 +197,12 @@ def parse_args(argv: Sequence[str]) -> AblateConfig:
     return cfg
 
 
+def hydra_list(items: Sequence[str]) -> str:
+    """A list of strings as one Hydra override value, each item quoted: ``['suite=x','videos=2']``
+    (unquoted, an item holding ``=`` does not parse)."""
+    return "[" + ",".join("'" + str(i).replace("\\", "\\\\").replace("'", "\\'") + "'" for i in items) + "]"
+
+
 def fit_argv(overrides: Sequence[str]) -> list[str]:
     """``python -m affordvla.fit OVERRIDES...`` in this interpreter."""
     return [sys.executable, "-m", "affordvla.fit", *overrides]
@@ -293,7 +299,7 @@ class Settings:
                     f"callbacks.sim_eval.trials={self.trials}", f"callbacks.sim_eval.workers={self.workers}",
                     f"callbacks.sim_eval.seed={self.preset.eval_seed}"]
             if self.preset.eval_overrides:
-                cmd.append("callbacks.sim_eval.overrides=[" + ",".join(self.preset.eval_overrides) + "]")
+                cmd.append("callbacks.sim_eval.overrides=" + hydra_list(self.preset.eval_overrides))
         return cmd + list(self.cfg.overrides)
 
     def eval_out(self, job: Job) -> Path:
