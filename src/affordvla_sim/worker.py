@@ -24,7 +24,8 @@ exception's ``episode_info()``, and the worker goes on with the next episode.
 
 A task may define ``observe_next_step()``: the worker calls it before each step whose observation
 the policy will be sent (LIBERO renders its cameras only then), and ``episode_info()``: a map added
-to each episode's result.
+to each episode's result. In eval mode, ``affordvla_sim.outcomes`` adds the episode's failure
+class where the task has one (LIBERO's pick-and-place goals).
 
 One JSON line per finished episode goes to stdout (the parent's progress bar); logs go to stderr.
 Every file is written to a temporary name and renamed, so a killed worker leaves no partial file.
@@ -40,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from affordvla_sim.outcomes import outcome_tracker
 from affordvla_sim.tasks import make_expert, make_spec, make_task
 
 
@@ -180,6 +182,11 @@ def eval_episode(task, client, seed: int, protocol: dict, save: bool,
         if i == wait - 1:
             _observe(task)
         task.step(noop)
+    tracker, tracker_error = None, None
+    try:  # failure analysis (privileged state); it never stops an episode
+        tracker = outcome_tracker(task)
+    except Exception as exc:
+        tracker_error = f"{type(exc).__name__}: {exc}"
     steps, calls = 0, 0
     infer_ms, server_ms, roundtrip_ms, sim_ms = [], [], [], []
     video, query_frames, aff_probs, aff_sel, query_steps = [], [], {v: [] for v in views}, {v: [] for v in views}, []
@@ -217,9 +224,15 @@ def eval_episode(task, client, seed: int, protocol: dict, save: bool,
             if j == len(todo) - 1:
                 _observe(task)  # the policy is queried on the state after this step
             t2 = time.perf_counter()
-            task.step(map_gripper(action, gripper))
+            executed = map_gripper(action, gripper)
+            task.step(executed)
             sim_ms.append((time.perf_counter() - t2) * 1e3)
             steps += 1
+            if tracker is not None:
+                try:
+                    tracker.step(executed)
+                except Exception as exc:
+                    tracker, tracker_error = None, f"{type(exc).__name__}: {exc}"
             if save:
                 cam = next(iter(views.values()))
                 frame = task.render((cam,))[cam]
@@ -233,6 +246,10 @@ def eval_episode(task, client, seed: int, protocol: dict, save: bool,
             "server_ms_mean": float(np.mean(server_ms)) if server_ms else None,
             "roundtrip_ms_mean": float(np.mean(roundtrip_ms)) if roundtrip_ms else None,
             "sim_step_ms_mean": float(np.mean(sim_ms)) if sim_ms else None}
+    if tracker is not None:
+        info.update(tracker.info(bool(success)))
+    elif tracker_error:
+        info["outcome_error"] = tracker_error
     arrays = None
     if save:
         arrays = {"video": np.stack(video) if video else np.zeros((0, task.size, task.size, 3), np.uint8),

@@ -67,6 +67,30 @@ def test_summary_reports_failure_outcomes_and_grasp_offsets():
     assert "outcomes" not in summarise({0: {"success": True, "instruction": "a", "steps": 3}}, [0])
 
 
+def test_summary_reports_libero_outcomes_per_task_and_grasps_near_another_object():
+    """LIBERO episodes (affordvla_sim.outcomes): outcome counts overall and per task, and how often
+    the gripper first closed nearer another object than the goal object."""
+    def ep(task_id, outcome, near=None):
+        r = {"success": outcome == "success", "instruction": f"task {task_id}", "steps": 50, "suite": "libero_spatial",
+             "task_id": task_id, "outcome": outcome}
+        if near is not None:
+            r.update(closed_near_target=near, grasp_xy_err_cm=1.0 if near else 9.0)
+        return r
+
+    results = dict(enumerate([ep(0, "success", True), ep(0, "wrong_object", False), ep(1, "not_placed", True),
+                              ep(1, "never_closed"), ep(1, "wrong_object", False)]))
+    s = summarise(results, list(results))
+    oc = s["outcomes"]
+    assert oc["counts"] == {"wrong_object": 2, "success": 1, "not_placed": 1, "never_closed": 1}
+    assert (oc["closed"], oc["closed_nearest_to_another_object"]) == (4, 2)
+    assert oc["grasp_xy_err_cm_median"]["wrong_object"] == 9.0
+    assert s["per_task"]["libero_spatial/00"]["outcomes"] == {"success": 1, "wrong_object": 1}
+    assert s["per_task"]["libero_spatial/01"]["outcomes"] == {"not_placed": 1, "never_closed": 1, "wrong_object": 1}
+    md = markdown(s, "t")
+    assert "nearer another object than the goal object in 2 of the 4 episodes" in md
+    assert "| libero_spatial/01 | 1 | 0 | 1 | 1 |" in md
+
+
 @pytest.mark.parametrize("args, needle", [
     (["checkpoint=x", "trails=3"], "trails"),
     (["checkpoint=x", "sim=pick_cubes"], "sim='pick_cubes' is not a valid choice"),

@@ -149,6 +149,49 @@ def test_gated_rendering_gives_the_envs_own_frames():
     assert r["instruction"].replace(" ", "_") in r["info"]["task_name"]
 
 
+def test_outcome_classes_of_real_libero_episodes():
+    """affordvla_sim.outcomes on LIBERO-Spatial task 1, official init state 0: the scripted expert's
+    episode is a success that closed next to the goal bowl; scored against the other bowl it is a
+    wrong_object grasp; an idle episode never closed; a goal without (On a b) / (In a b) gets no tracker."""
+    out = _in_libero_venv("""
+        import json
+        import numpy as np
+        from affordvla_sim.outcomes import LiberoOutcome, outcome_tracker
+        from affordvla_sim.tasks import make_expert, make_spec, make_task
+
+        task = make_task("libero", make_spec("libero", {"renderer": "fast", "camera_size": 64}))
+        noop = np.zeros(7); noop[-1] = -1.0
+        task.reset(0, suite="libero_spatial", task_id=1, init_state=0)
+        for _ in range(10):  # the protocol's wait steps
+            task.step(noop)
+        expert, tracker = make_expert("libero", task), outcome_tracker(task)
+        decoy = LiberoOutcome(task, target=next(n for n in tracker.bodies if "bowl" in n and n != tracker.target))
+        for _ in range(300):
+            a = expert.act()
+            task.step(a)
+            tracker.step(a)
+            decoy.step(a)
+            if task.success():
+                break
+        real, wrong = tracker.info(task.success()), decoy.info(False)
+        task.reset(0, suite="libero_spatial", task_id=1, init_state=0)
+        idle = outcome_tracker(task)
+        for _ in range(10):
+            task.step(noop)
+            idle.step(noop)
+        task.reset(0, suite="libero_goal", task_id=0, init_state=0)
+        print(json.dumps({"real": real, "wrong": wrong, "idle": idle.info(False), "goal": outcome_tracker(task) is None}))
+        task.close()
+    """)
+    r = json.loads(out.strip().splitlines()[-1])
+    real, wrong = r["real"], r["wrong"]
+    assert real["outcome"] == "success" and real["closed_near_target"] and real["grasp_xy_err_cm"] < 6, real
+    assert real["goal_object"] in real["lifted_cm"] and real["lifted_cm"][real["goal_object"]] > 5
+    assert wrong["outcome"] == "wrong_object" and not wrong["closed_near_target"] and wrong["grasp_xy_err_cm"] > 20
+    assert r["idle"]["outcome"] == "never_closed" and "closed_near_target" not in r["idle"]
+    assert r["goal"]
+
+
 def test_one_real_episode_per_suite(tiny_checkpoint, tmp_path, capsys):
     """Task 0, init state 0 of each of the four suites, 16 policy steps, through the worker pool."""
     require_libero_python()
@@ -185,6 +228,12 @@ def test_one_real_episode_per_suite(tiny_checkpoint, tmp_path, capsys):
         assert q.shape == (e["policy_calls"], 2, 64, 64, 3) and q.std() > 5  # both views, resized to the model's 64
         assert video.shape == (e["steps"], 256, 256, 3) and video.std() > 5
     assert eps["libero_object"]["instruction"] == "pick up the alphabet soup and place it in the basket"
+    # failure classes (affordvla_sim.outcomes) where the goal is one pick-and-place, none elsewhere
+    for s in ("libero_spatial", "libero_object"):
+        assert eps[s]["outcome"] in ("success", "not_placed", "wrong_object", "missed_grasp", "never_closed"), eps[s]
+        assert "outcome_error" not in eps[s]
+    assert "outcome" not in eps["libero_10"] and "outcome_error" not in eps["libero_10"]
+    assert sum(r["outcomes"]["counts"].values()) == 2
     with av.open(str(out / r["media"]["videos"][0])) as c:
         assert sum(1 for _ in c.decode(video=0)) == 16
     # the paper's LIBERO table with our row, beside results.json and from the tables CLI (LaTeX too)

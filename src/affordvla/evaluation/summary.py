@@ -47,6 +47,9 @@ def summarise(results: dict[int, dict], requested: list[int]) -> dict[str, Any]:
                      task_name=r.get("task_name"))
         t["n"] += 1
         t["successes"] += int(bool(r["success"]))
+        if r.get("outcome"):
+            t.setdefault("outcomes", {})
+            t["outcomes"][r["outcome"]] = t["outcomes"].get(r["outcome"], 0) + 1
     for t in per_task.values():
         rate(t)
     per_suite: dict[str, dict[str, Any]] = {}
@@ -120,6 +123,10 @@ def _outcomes(done: list[dict]) -> dict[str, Any]:
     wrong = [r for r in have if r.get("nearest_cube_at_close") and r.get("instruction")]
     if wrong:
         out["closed_nearest_to_another_cube"] = sum(r["nearest_cube_at_close"] not in r["instruction"] for r in wrong)
+    closed = [r for r in have if isinstance(r.get("closed_near_target"), bool)]  # LIBERO (affordvla_sim.outcomes)
+    if closed:
+        out["closed_nearest_to_another_object"] = sum(not r["closed_near_target"] for r in closed)
+        out["closed"] = len(closed)
     return out
 
 
@@ -152,4 +159,12 @@ def markdown(summary: dict[str, Any], header: str) -> str:
         for name, n in oc["counts"].items():
             e = errs.get(name)
             lines.append(f"| {name} | {n} | {'n/a' if e is None else f'{e:.2f}'} |")
+        if oc.get("closed"):
+            lines += ["", f"The gripper first closed nearer another object than the goal object in "
+                          f"{oc['closed_nearest_to_another_object']} of the {oc['closed']} episodes where it closed."]
+        by_task = {k: t["outcomes"] for k, t in summary["per_task"].items() if t.get("outcomes")}
+        if len(by_task) > 1:
+            names = list(oc["counts"])
+            lines += ["", "| task | " + " | ".join(names) + " |", "|---|" + "---:|" * len(names)]
+            lines += [f"| {k} | " + " | ".join(str(c.get(n, 0)) for n in names) + " |" for k, c in by_task.items()]
     return "\n".join(lines) + "\n"
