@@ -93,6 +93,15 @@ def per_task_table(loaded: list[tuple[str, SeedResult, dict[str, Any]]]) -> str:
         lo, hi = wilson_interval(res.successes, res.episodes)
         totals.append(f"**{res.successes}/{res.episodes}** [{100 * lo:.1f}-{100 * hi:.1f}]")
     lines.append("| all | (95% Wilson interval) | " + " | ".join(totals) + " |")
+    outcomes = [(raw.get("outcomes") or {}) for _, _, raw in loaded]
+    classes = list(dict.fromkeys(c for oc in outcomes for c in (oc.get("counts") or {})))
+    if classes:  # evaluations since affordvla_sim/outcomes.py; older ones show "—"
+        lines += ["", "| outcome | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+        for c in classes:
+            lines.append(f"| {c} | " + " | ".join(str((oc.get("counts") or {}).get(c, 0)) if oc else "—"
+                                                  for oc in outcomes) + " |")
+        lines.append("| closed nearest another object / closed | " + " | ".join(
+            f"{oc['closed_nearest_to_another_object']}/{oc['closed']}" if oc.get("closed") else "—" for oc in outcomes) + " |")
     return "\n".join(lines) + "\n"
 
 
