@@ -10,6 +10,9 @@
 `write` builds a small deterministic dataset (3 episodes of 6/9/12 frames, two 48x64 camera views
 stored as video, an 8-dim float32 state, a 7-dim action, one task string per episode) with
 `LeRobotDataset.create(..., use_videos=True)` + `add_frame` + `save_episode` + `finalize`.
+`write --layout libero` writes the same frames in the hub's LeRobot LIBERO layout (cameras
+`observation.images.image` / `observation.images.wrist_image`, 64x64, a Panda, 20 fps, LIBERO
+instructions), the layout `experiment=libero_spatial_cpu` trains from.
 
 `dump` loads ROOT with `LeRobotDataset` and saves, for every frame in global row order, the decoded
 camera images as uint8 HWC (`<key>` -> [N, H, W, 3]), every numeric feature, `episode_index`,
@@ -39,6 +42,17 @@ H, W = 48, 64
 EPISODE_LENGTHS = (6, 9, 12)
 TASKS = ("pick up the red block", "push the green cube to the left", "open the top drawer")
 CAMERAS = ("observation.images.front", "observation.images.wrist")
+#: ``write --layout``: repo id, cameras, frame size, fps, robot and task texts
+LAYOUTS = {
+    "generic": dict(repo_id="affordvla/interop_fixture", cameras=CAMERAS, size=(H, W), fps=FPS,
+                    robot_type="synthetic_arm", tasks=TASKS),
+    "libero": dict(repo_id="affordvla/libero_layout_fixture",
+                   cameras=("observation.images.image", "observation.images.wrist_image"), size=(64, 64), fps=20,
+                   robot_type="panda",
+                   tasks=("pick up the red bowl and place it on the plate",
+                          "pick up the green box and place it in the basket",
+                          "pick up the red bowl next to the plate and place it on the plate")),
+}
 
 
 def synthetic_frame(camera: int, episode: int, frame: int, h: int = H, w: int = W) -> np.ndarray:
@@ -68,27 +82,29 @@ def synthetic_vectors(episode: int, frame: int) -> tuple[np.ndarray, np.ndarray]
 def cmd_write(args: argparse.Namespace) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    layout = LAYOUTS[args.layout]
+    h, w = layout["size"]
     features = {
         "observation.state": {"dtype": "float32", "shape": (8,), "names": [f"q{i}" for i in range(8)]},
         "action": {"dtype": "float32", "shape": (7,), "names": [f"a{i}" for i in range(7)]},
     }
-    for cam in CAMERAS:
-        features[cam] = {"dtype": "video", "shape": (H, W, 3), "names": ["height", "width", "channels"]}
+    for cam in layout["cameras"]:
+        features[cam] = {"dtype": "video", "shape": (h, w, 3), "names": ["height", "width", "channels"]}
     ds = LeRobotDataset.create(
-        repo_id="affordvla/interop_fixture",
-        fps=FPS,
+        repo_id=layout["repo_id"],
+        fps=layout["fps"],
         features=features,
         root=args.root,
-        robot_type="synthetic_arm",
+        robot_type=layout["robot_type"],
         use_videos=True,
         vcodec=args.vcodec,
     )
     for ep, length in enumerate(EPISODE_LENGTHS):
         for f in range(length):
             state, action = synthetic_vectors(ep, f)
-            frame = {"observation.state": state, "action": action, "task": TASKS[ep]}
-            for c, cam in enumerate(CAMERAS):
-                frame[cam] = synthetic_frame(c, ep, f)
+            frame = {"observation.state": state, "action": action, "task": layout["tasks"][ep]}
+            for c, cam in enumerate(layout["cameras"]):
+                frame[cam] = synthetic_frame(c, ep, f, h, w)
             ds.add_frame(frame)
         ds.save_episode()
     ds.finalize()
@@ -168,6 +184,8 @@ def main(argv: list[str] | None = None) -> int:
     w = sub.add_parser("write", help="write a small dataset with LeRobot's own writer")
     w.add_argument("root")
     w.add_argument("--vcodec", default="libsvtav1")
+    w.add_argument("--layout", choices=sorted(LAYOUTS), default="generic",
+                   help="generic (front / wrist cameras) or libero (the hub's LeRobot LIBERO keys)")
     d = sub.add_parser("dump", help="load ROOT with LeRobotDataset and save every frame to OUT.npz")
     d.add_argument("root")
     d.add_argument("out")

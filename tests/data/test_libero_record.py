@@ -6,6 +6,7 @@ init state; the hub layout trains with the same experiment config; the expert on
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -138,13 +139,19 @@ def test_recorded_initial_states_are_not_official_init_states(recorded):
 
 
 def test_the_hub_layout_trains_with_the_libero_experiment(compose, tmp_path):
-    """A dataset in the hub's LeRobot LIBERO layout (cameras image / wrist_image, 8-dim state, 7-dim
-    action, masks from affordvla.annotate's columns) trains with experiment=libero_spatial_cpu, given
-    only its root: the CPU-scale run and a GPU run differ in data source and scale alone."""
-    from affordvla.data.synthetic_lerobot import write_synthetic_lerobot
+    """A dataset the real LeRobot wrote in the hub's LeRobot LIBERO layout (cameras image /
+    wrist_image, 8-dim state, 7-dim action; tests/fixtures/lerobot/v30_libero_layout), given masks by
+    affordvla.annotate as a user of the hub's data would, trains with experiment=libero_spatial_cpu
+    given only its root: the CPU-scale run and a GPU run differ in data source and scale alone."""
+    from affordvla.data.annotate import main as annotate
     from affordvla.training.fit import run
 
-    root = write_synthetic_lerobot(tmp_path / "libero_hub", episode_lengths=(6, 5, 6), image_size=64, fps=10)
+    root = tmp_path / "libero_hub"
+    shutil.copytree(Path(__file__).resolve().parents[1] / "fixtures" / "lerobot" / "v30_libero_layout", root)
+    assert annotate([f"dataset={root}", "segmenter=color_prompt", "preset=libero", "progress=false"]) == 0
+    meta = json.loads((root / "meta" / "affordance.json").read_text())
+    assert meta["views"] == {"primary": "observation.images.image", "wrist": "observation.images.wrist_image"}
+    assert meta["empty_masks"]["primary"] < meta["frames"] == 27  # the named red bowl is found in some frames
     cfg = compose("experiment=libero_spatial_cpu", "record.enabled=false", f"data.sources=[{{root: '{root}'}}]",
                   "trainer.max_steps=3", "trainer.val_check_interval=3", "trainer.compile=[]", "data.cache=none",
                   "data.batch_size=2", "data.val_batch_size=2", "data.val_fraction=0.34", "data.image_size=64",
