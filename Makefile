@@ -87,7 +87,7 @@ reproduce-cpu: setup
 	    benchmarks/results/reproduce_cpu/ && echo "table: benchmarks/results/reproduce_cpu/table.md"; exit $$rc
 
 # LIBERO at CPU scale (configs/scale/cpu_libero.yaml). The scripted expert records 20 episodes per task
-# of a suite in LIBERO's own envs (~70 min a suite on 2 cores; reused by fingerprint); SUITE=libero_object
+# of a suite in LIBERO's own envs (~42 min for LIBERO-Spatial on 2 cores; reused by fingerprint); SUITE=libero_object
 SUITE ?= libero_spatial
 record-libero: setup libero-venv
 	$(PY) -m affordvla.record task=libero suite=$(SUITE) episodes=20 workers=2 seed=0 spec.renderer=fast spec.camera_size=128

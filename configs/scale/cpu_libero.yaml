@@ -1,7 +1,7 @@
 # @package _global_
 # scale=cpu_libero: LIBERO at CPU scale. The tiny random-init Qwen3-VL (128 px) trains multi-task
 # on the suite's 10 tasks from 20 scripted-expert episodes per task (recorded by the first run in
-# LIBERO's own envs, reused by fingerprint; ~50 min for a suite on 2 cores), and its final
+# LIBERO's own envs, reused by fingerprint; ~42 min for LIBERO-Spatial on 2 cores), and its final
 # checkpoint is evaluated by LIBERO's own success predicates on the suite's official init states
 # (10 per task: 100 episodes) with the paper's protocol (configs/sim/libero.yaml: 10 wait steps,
 # max steps per suite, 8-action chunks, gripper binarised).
