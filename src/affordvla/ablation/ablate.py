@@ -519,13 +519,18 @@ class Runner:
 
 
 # ============================================================================ output
+def setting_line(settings: Settings) -> str:
+    """The caption's setting: preset, seeds and the sim's trials."""
+    setting = f"{settings.preset_name} preset, seeds {list(settings.cfg.seeds)}"
+    if settings.sim:  # a suite sim (LIBERO) runs ``trials`` per task: the table's n counts the episodes
+        setting += f", trials={settings.trials} per seed (per task on a suite sim)"
+    return setting
+
+
 def render(settings: Settings, results: dict[str, list[SeedResult]]) -> tuple[str, str]:
-    cfg = settings.cfg
-    setting = f"{settings.preset_name} preset, seeds {list(cfg.seeds)}"
-    if settings.sim:
-        setting += f", {settings.trials} episodes per seed"
-    md = ablation_table(cfg.table, results, "markdown", sim=settings.sim, setting=setting)
-    tex = ablation_table(cfg.table, results, "latex", sim=settings.sim, setting=setting)
+    setting = setting_line(settings)
+    md = ablation_table(settings.cfg.table, results, "markdown", sim=settings.sim, setting=setting)
+    tex = ablation_table(settings.cfg.table, results, "latex", sim=settings.sim, setting=setting)
     return md, tex
 
 
@@ -538,9 +543,8 @@ def write_outputs(settings: Settings, results: dict[str, list[SeedResult]]) -> P
                "trials": settings.trials, "seeds": list(settings.cfg.seeds),
                "rows": {k: [r.to_dict() for r in v] for k, v in results.items()}}
     atomic_write_text(out / "results.json", json.dumps(payload, indent=1))
-    cfg = settings.cfg
-    setting = f"{settings.preset_name} preset, seeds {list(cfg.seeds)}"
-    if not ablation_figure(ABLATIONS[cfg.table], results, out / "figure.png", sim=settings.sim, setting=setting):
+    if not ablation_figure(ABLATIONS[settings.cfg.table], results, out / "figure.png", sim=settings.sim,
+                           setting=setting_line(settings)):
         (out / "figure.png").unlink(missing_ok=True)  # no row evaluated: no figure (not an old one)
     return out
 
