@@ -179,7 +179,7 @@ def test_time_sampling_distribution():
     t = head.sample_time(20000, "cpu", generator=gen(0))
     assert t.shape == (20000,)
     assert t.min() >= 0.0 and t.max() <= 1.0
-    s = head.noise_s
+    s = head.config.noise_s
     expected = (s - 0.6) / s
     assert abs(t.mean().item() - expected) < 0.02
     # Biased towards t = 0 (noise).
@@ -193,7 +193,7 @@ def test_time_sampling_general_beta():
     torch.manual_seed(0)
     t = head.sample_time(5000, "cpu", generator=gen(0))
     assert t.min() >= 0.0 and t.max() <= 1.0
-    assert abs(t.mean().item() - (head.noise_s - 0.5) / head.noise_s) < 0.03
+    assert abs(t.mean().item() - (head.config.noise_s - 0.5) / head.config.noise_s) < 0.03
 
 
 def test_action_mask_excludes_steps_and_dims():
@@ -318,7 +318,7 @@ def test_groot_block_is_the_default_and_matches_its_definition():
     from affordvla.models.action_head import _GrootBlock
 
     head = make_head()
-    assert head.block == "groot" and all(isinstance(b, _GrootBlock) for b in head.blocks)
+    assert head.config.block == "groot" and all(isinstance(b, _GrootBlock) for b in head.blocks)
     blk = head.blocks[0]
     assert blk.adaln[1].out_features == 2 * 32 and not hasattr(blk, "gate")
     torch.manual_seed(0)

@@ -133,7 +133,7 @@ def test_position_embedding_breaks_permutation_equivariance(monkeypatch: pytest.
         permuted = dec(queries, patches[:, perm], (gh, gw)).flatten(1)
     assert (permuted - base[:, perm]).abs().max() > 1e-3
 
-    zero_pe = lambda grid, device, dtype: torch.zeros(grid[0] * grid[1], dec.dim, device=device, dtype=dtype)
+    zero_pe = lambda grid, device, dtype: torch.zeros(grid[0] * grid[1], dec.config.dim, device=device, dtype=dtype)
     monkeypatch.setattr(dec, "position_embedding", zero_pe)
     with torch.no_grad():
         base = dec(queries, patches, (gh, gw)).flatten(1)

@@ -7,7 +7,7 @@ import re
 import pytest
 import torch
 
-from affordvla.config.schema import PoolingConfig
+from affordvla.config.schema import HardPoolingConfig, PoolingConfig, SoftPoolingConfig, TopKPoolingConfig
 from affordvla.models.pooling import (
     POOLING,
     AffordanceEmbedder,
@@ -194,14 +194,18 @@ def test_registry_and_build() -> None:
         assert name in str(info.value)
     pool = build_pooling(PoolingConfig(name="topk_st", k=4, tau=0.5, threshold=0.3))  # each reads its own keys
     assert isinstance(pool, TopKStraightThroughPooling) and isinstance(pool, MaskPooling)
-    assert (pool.k, pool.tau) == (4, 0.5)
+    assert pool.config == TopKPoolingConfig(k=4, tau=0.5)  # its own class: no threshold
     soft = build_pooling(PoolingConfig(name="soft", normalization="softmax"))
-    assert isinstance(soft, DenseSoftPooling) and soft.normalization == "softmax"
+    assert isinstance(soft, DenseSoftPooling) and soft.config == SoftPoolingConfig(normalization="softmax")
     hard = build_pooling(PoolingConfig(name="hard", threshold=0.7))
-    assert isinstance(hard, HardRegionPooling) and hard.threshold == 0.7
+    assert isinstance(hard, HardRegionPooling) and hard.config == HardPoolingConfig(threshold=0.7)
+    # a strategy is built from its own config class as well; its keys are checked there
+    assert HardRegionPooling(HardPoolingConfig(threshold=0.2)).config.threshold == 0.2
+    with pytest.raises(ValueError, match=re.escape("pooling.threshold=1.5")):
+        HardPoolingConfig(threshold=1.5).check("pooling")
     # the section is checked once, naming the key (affordvla.config.checks.check_pooling)
     for bad, needle in ((dict(name="hard", threshold=1.5), "pooling.threshold=1.5"), (dict(k=0), "pooling.k=0"),
-                        (dict(tau=0.0), "pooling.tau=0.0"), (dict(position_frequencies=-1), "pooling.position_frequencies=-1")):
+                        (dict(tau=0.0), "pooling.tau=0.0"), (dict(name="soft", tau=-1.0), "pooling.tau=-1.0"), (dict(position_frequencies=-1), "pooling.position_frequencies=-1")):
         with pytest.raises(ValueError, match=re.escape(needle)):
             build_pooling(PoolingConfig(**bad))
 
@@ -306,3 +310,28 @@ def test_mask_weighted_position_features_place_the_target_inside_a_patch() -> No
     torch.testing.assert_close(rm[1], hard.from_mask(feats, mask)[0][1])
     with pytest.raises(ValueError, match="position_weights"):
         AffordanceEmbedder(PoolingConfig(name="hard", position_frequencies=2, position_weights="centre"), **kw)
+
+
+def test_pooling_section_is_derived_from_each_strategys_own_config_class() -> None:
+    """One config class per strategy (POOLING_CONFIGS, by name, the same names as the registry);
+    the composed ``pooling`` node holds exactly their keys, the name and the embedder's, each
+    declared once: a key two strategies share (tau) has one type and one default."""
+    from dataclasses import fields
+
+    from affordvla.config.schema import POOLING_CONFIGS, EmbedderConfig
+
+    assert set(POOLING_CONFIGS) == set(POOLING.names())
+    assert all(POOLING.get(n).config_class is c for n, c in POOLING_CONFIGS.items())
+    union = [f.name for f in fields(PoolingConfig)]
+    own = {f.name for c in (*POOLING_CONFIGS.values(), EmbedderConfig) for f in fields(c)}
+    assert union[0] == "name" and set(union[1:]) == own and len(union) == len(set(union))
+    defaults = {f.name: f.default for f in fields(PoolingConfig)}
+    for cls in POOLING_CONFIGS.values():
+        for f in fields(cls):
+            assert defaults[f.name] == f.default, (cls.__name__, f.name)
+    # --help shows every key with its help line and choices (the union is generated: no `#:`
+    # comments to read, so each class declares its help with option())
+    from affordvla.cli import keys
+    shown = {k.key: k for k in keys(PoolingConfig)}
+    assert set(shown) == set(union) and all(k.help for k in shown.values())
+    assert shown["normalization"].choices == ("sigmoid", "softmax")

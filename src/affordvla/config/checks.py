@@ -13,7 +13,7 @@ code; ``key`` prefixes the messages (the section's place in the fit config).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 from affordvla.config.schema import (
     ACTION_HEAD_BLOCKS,
@@ -25,21 +25,12 @@ from affordvla.config.schema import (
     LOGGERS,
     NORMALIZATION_MODES,
     NORMALIZATION_STATS,
-    POOLING_NORMALIZATIONS,
-    POSITION_WEIGHTS,
     RESUME_MODES,
+    embedder_config,
+    strategy_config,
 )
+from affordvla.config.options import choice
 from affordvla.errors import ConfigError
-
-#: the most Fourier frequencies pooling.position_frequencies takes
-MAX_POSITION_FREQUENCIES = 16
-
-
-def choice(key: str, value: Any, valid: Iterable[Any]) -> None:
-    """``key=value`` must be one of ``valid`` (the message lists them)."""
-    valid = tuple(valid)
-    if value not in valid:
-        raise ConfigError(f"{key}={value!r} is not a valid choice; valid choices: {', '.join(map(str, valid))}")
 
 
 def at_scale(cfg: Any, message: str) -> str:
@@ -86,22 +77,12 @@ def check_run(cfg: Any) -> None:
 
 
 def check_pooling(p: Any, key: str = "pooling") -> None:
-    """The pooling section: the strategy's own keys (``soft``: normalization; ``hard``: threshold;
-    ``topk_st``: k) and the embedder's position keys. The strategy name itself is a registry choice
+    """The pooling section: the chosen strategy's own keys (its config class's ``check``) and the
+    embedder's position keys. The strategy name itself is a registry choice
     (:func:`affordvla.training.checks.check_fit_config`), and k against the patch grid needs the
     vision spec (there too)."""
-    if p.name == "soft":
-        choice(f"{key}.normalization", p.normalization, POOLING_NORMALIZATIONS)
-    if p.name == "hard" and not 0.0 < p.threshold < 1.0:
-        raise ConfigError(f"{key}.threshold={p.threshold} must lie in (0, 1)")
-    if p.name == "topk_st" and (int(p.k) != p.k or p.k < 1):
-        raise ConfigError(f"{key}.k={p.k} must be a positive integer")
-    if p.tau <= 0:
-        raise ConfigError(f"{key}.tau={p.tau} must be > 0")
-    choice(f"{key}.position_weights", p.position_weights, POSITION_WEIGHTS)
-    if not 0 <= p.position_frequencies <= MAX_POSITION_FREQUENCIES:
-        raise ConfigError(f"{key}.position_frequencies={p.position_frequencies} must lie in "
-                          f"[0, {MAX_POSITION_FREQUENCIES}] (0: the paper's embedder)")
+    strategy_config(p).check(key)
+    embedder_config(p).check(key)
 
 
 def check_backbone(cfg: Any) -> None:

@@ -4,10 +4,13 @@ Here, not in ``affordvla.cli``, so that ``affordvla.config`` imports nothing out
 
 from __future__ import annotations
 
-from dataclasses import field
-from typing import Any, Callable, Sequence
+from collections.abc import Mapping
+from dataclasses import field, fields, is_dataclass, replace
+from typing import Any, Callable, Iterable, Sequence
 
-from omegaconf import MISSING
+from omegaconf import MISSING, OmegaConf
+
+from affordvla.errors import ConfigError
 
 
 def option(default: Any = MISSING, help: str = "", *, choices: Sequence[str] | Callable[[], Sequence[str]] | None = None,
@@ -20,3 +23,32 @@ def option(default: Any = MISSING, help: str = "", *, choices: Sequence[str] | C
     if default_factory is not None:
         return field(default_factory=default_factory, metadata=md)
     return field(default=default, metadata=md)
+
+
+def typed_section(cls: type, section: Any) -> Any:
+    """``section`` as an instance of the dataclass ``cls``: a component's own typed copy of its
+    config section, given the dataclass itself, the composed config's node or a mapping. A component
+    keeps it as ``self.config`` and reads every setting from there, so no setting is restated as
+    an attribute of its own."""
+    if not is_dataclass(cls):
+        raise TypeError(f"typed_section: {cls!r} is not a dataclass")
+    if isinstance(section, cls):
+        return replace(section)
+    if OmegaConf.is_config(section):
+        section = OmegaConf.to_object(section)
+        if isinstance(section, cls):
+            return section
+    if isinstance(section, Mapping):
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(section) - names)
+        if unknown:
+            raise TypeError(f"{cls.__name__}: unknown keys {unknown}; valid keys: {sorted(names)}")
+        return cls(**section)
+    raise TypeError(f"{cls.__name__}: expected a {cls.__name__}, a config node or a mapping, got {type(section).__name__}")
+
+
+def choice(key: str, value: Any, valid: Iterable[Any]) -> None:
+    """``key=value`` must be one of ``valid`` (the message lists them)."""
+    valid = tuple(valid)
+    if value not in valid:
+        raise ConfigError(f"{key}={value!r} is not a valid choice; valid choices: {', '.join(map(str, valid))}")

@@ -12,12 +12,13 @@ registered components (pooling strategy, affordance source, ...), by
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any, Dict, List, Optional
 
 from omegaconf import MISSING
 
-from affordvla.config.options import option
+from affordvla.config.options import choice, option
+from affordvla.errors import ConfigError
 
 
 @dataclass
@@ -142,28 +143,138 @@ class AffordanceHeadConfig:
 POOLING_NORMALIZATIONS = ("sigmoid", "softmax")
 #: what the position features' centroid averages (pooling.position_weights)
 POSITION_WEIGHTS = ("selection", "mask")
+#: pooling.position_frequencies lies in [0, this]
+MAX_POSITION_FREQUENCIES = 16
+
+
+# Mask pooling: one config class per strategy (its own keys and their checks), chosen by
+# ``pooling.name`` (POOLING_CONFIGS); the strategy (affordvla.models.pooling.POOLING) is built from
+# its class alone. The composed ``pooling`` node (PoolingConfig) is derived from them: every
+# strategy's keys plus the name and the embedder's position keys, so one YAML or a scale preset
+# may set a key for every row of a table (``scale=cpu`` sets ``pooling.k``). Adding a strategy:
+# its class here and in POOLING_CONFIGS, its module in affordvla.models.pooling, one YAML.
+
+def _temperature() -> Any:
+    return option(1.0, "softmax temperature: soft's weights with normalization=softmax; topk_st's straight-through surrogate")
 
 
 @dataclass
-class PoolingConfig:
-    """Mask pooling: ``hard`` (region), ``soft`` (dense), ``topk_st`` (sparse top-k straight-through)."""
+class TopKPoolingConfig:
+    """``pooling=topk_st`` (the paper's): the mean of the k highest-scoring patches forward, the
+    gradient through ``q = k * softmax(G / tau)``."""
 
-    #: mask pooling strategy (affordvla.models.pooling.POOLING)
-    name: str = "topk_st"
-    #: patches kept by topk_st
-    k: int = 16
-    #: temperature of the soft mask
-    tau: float = 1.0
-    #: hard pooling: mask probability above which a patch is in the region
-    threshold: float = 0.5
-    #: soft pooling: mask logits -> weights
-    normalization: str = option("sigmoid", choices=POOLING_NORMALIZATIONS)
-    #: extension (paper: 0): Fourier features of the selection's centroid on the patch grid are
-    #: concatenated to the pooled feature before W_aff (affordvla.models.pooling.AffordanceEmbedder)
-    position_frequencies: int = 0
-    #: the centroid's weights: ``selection`` (the pooling's own) or ``mask`` (the soft mask, sigmoid(G)
-    #: or the given coverage: sub-patch precise)
-    position_weights: str = option("selection", choices=POSITION_WEIGHTS)
+    k: int = option(16, "patches kept by topk_st")
+    tau: float = _temperature()
+
+    def check(self, key: str) -> None:
+        if int(self.k) != self.k or self.k < 1:
+            raise ConfigError(f"{key}.k={self.k} must be a positive integer")
+        if self.tau <= 0:
+            raise ConfigError(f"{key}.tau={self.tau} must be > 0")
+
+
+@dataclass
+class HardPoolingConfig:
+    """``pooling=hard``: the mean of the patches with ``sigmoid(G) > threshold``; no gradient to G."""
+
+    threshold: float = option(0.5, "hard pooling: mask probability above which a patch is in the region")
+
+    def check(self, key: str) -> None:
+        if not 0.0 < self.threshold < 1.0:
+            raise ConfigError(f"{key}.threshold={self.threshold} must lie in (0, 1)")
+
+
+@dataclass
+class SoftPoolingConfig:
+    """``pooling=soft``: a dense weighted mean over every patch, differentiable in G."""
+
+    tau: float = _temperature()
+    normalization: str = option("sigmoid", "soft pooling: mask logits -> weights", choices=POOLING_NORMALIZATIONS)
+
+    def check(self, key: str) -> None:
+        choice(f"{key}.normalization", self.normalization, POOLING_NORMALIZATIONS)
+        if self.tau <= 0:
+            raise ConfigError(f"{key}.tau={self.tau} must be > 0")
+
+
+#: each pooling strategy's config class, by ``pooling.name`` (the registry affordvla.models.pooling.POOLING
+#: holds the same names; it checks so at import)
+POOLING_CONFIGS: Dict[str, type] = {"topk_st": TopKPoolingConfig, "hard": HardPoolingConfig, "soft": SoftPoolingConfig}
+
+
+@dataclass
+class _PoolingName:
+    name: str = option("topk_st", "mask pooling strategy (affordvla.models.pooling.POOLING)")
+
+
+@dataclass
+class EmbedderConfig:
+    """The keys of the embedder every strategy feeds (affordvla.models.pooling.AffordanceEmbedder)."""
+
+    position_frequencies: int = option(0, "extension (paper: 0): Fourier features of the selection's centroid on the "
+                                          "patch grid, concatenated to the pooled feature before W_aff")
+    position_weights: str = option("selection", "the centroid's weights: selection (the pooling's own) or mask (the soft "
+                                                "mask, sigmoid(G) or the given coverage: sub-patch precise)",
+                                   choices=POSITION_WEIGHTS)
+
+    def check(self, key: str) -> None:
+        choice(f"{key}.position_weights", self.position_weights, POSITION_WEIGHTS)
+        if not 0 <= self.position_frequencies <= MAX_POSITION_FREQUENCIES:
+            raise ConfigError(f"{key}.position_frequencies={self.position_frequencies} must lie in "
+                              f"[0, {MAX_POSITION_FREQUENCIES}] (0: the paper's embedder)")
+
+
+def _shared_keys_agree(classes: tuple) -> None:
+    """A key two strategies share (``tau``) must mean the same in both: one type, one default."""
+    seen: Dict[str, Any] = {}
+    for cls in classes:
+        for f in fields(cls):
+            if f.name in seen and (seen[f.name].type, seen[f.name].default) != (f.type, f.default):
+                raise TypeError(f"pooling key {f.name!r}: {cls.__name__} declares it unlike another strategy")
+            seen.setdefault(f.name, f)
+
+
+def pick_section(cls: type, section: Any) -> Any:
+    """An instance of the dataclass ``cls`` with its keys read from ``section``: an instance of
+    ``cls`` itself, or a wider section (a dataclass, a config node or a dict) that holds them."""
+    if type(section) is cls:
+        return section
+    if isinstance(section, dict):
+        return cls(**{f.name: section[f.name] for f in fields(cls)})
+    return cls(**{f.name: getattr(section, f.name) for f in fields(cls)})
+
+
+def strategy_config(section: Any) -> Any:
+    """The chosen strategy's own config (an instance of ``POOLING_CONFIGS[section.name]``) from the
+    ``pooling`` section (a :class:`PoolingConfig`, the composed node, a dict, or a strategy's own config)."""
+    if type(section) in POOLING_CONFIGS.values():
+        return section
+    name = section["name"] if isinstance(section, dict) else section.name
+    if name not in POOLING_CONFIGS:
+        raise ConfigError(f"pooling.name={name!r} is not a valid choice; valid choices: {', '.join(POOLING_CONFIGS)}")
+    return pick_section(POOLING_CONFIGS[name], section)
+
+
+def embedder_config(section: Any) -> EmbedderConfig:
+    """The embedder's keys of the ``pooling`` section."""
+    return pick_section(EmbedderConfig, section)
+
+
+def _check_pooling(self: Any, key: str = "pooling") -> None:
+    strategy_config(self).check(key)
+    embedder_config(self).check(key)
+
+
+_shared_keys_agree(tuple(POOLING_CONFIGS.values()))
+# the composed node: the name first, every strategy's keys in POOLING_CONFIGS' order, the embedder's
+# last (dataclass fields follow the bases' reversed MRO)
+PoolingConfig = dataclass(type("PoolingConfig", (EmbedderConfig, *reversed(POOLING_CONFIGS.values()), _PoolingName), {
+    "__module__": __name__, "__qualname__": "PoolingConfig",
+    "__doc__": "Mask pooling: ``hard`` (region), ``soft`` (dense), ``topk_st`` (sparse top-k straight-through). "
+               "Every strategy's keys (POOLING_CONFIGS) and the embedder's (EmbedderConfig), derived from their "
+               "classes; :func:`strategy_config` gives the chosen strategy's own.",
+    "check": _check_pooling,
+}))
 
 
 @dataclass

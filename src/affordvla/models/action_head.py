@@ -31,6 +31,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from affordvla.config.checks import check_action_head, check_noise_scale
+from affordvla.config.options import typed_section
 from affordvla.config.schema import ACTION_HEAD_BLOCKS, ActionHeadConfig
 from affordvla.models.invariance import per_sample
 
@@ -160,24 +161,10 @@ class FlowMatchingActionHead(nn.Module):
         check_action_head(cfg)
         if int(cond_dim) < 1:
             raise ValueError(f"cond_dim must be >= 1, got {cond_dim}")
-        self.cond_dim = cond_dim
-        self.state_dim = state_dim = int(cfg.state_dim)
-        self.action_dim = action_dim = int(cfg.action_dim)
-        self.chunk_size = chunk_size = int(cfg.chunk_size)
-        self.hidden_dim = hidden_dim = int(cfg.hidden_dim)
-        self.num_layers = num_layers = int(cfg.num_layers)
-        self.num_heads = num_heads = int(cfg.num_heads)
-        self.output_dim = output_dim = int(cfg.output_dim)
-        self.num_future_tokens = num_future_tokens = int(cfg.num_future_tokens)
-        self.num_inference_steps = int(cfg.num_inference_steps)
-        self.noise_scale = float(cfg.noise_scale)
-        self.repeated_diffusion_steps = int(cfg.repeated_diffusion_steps)
-        self.noise_beta_alpha = float(cfg.noise_beta_alpha)
-        self.noise_beta_beta = float(cfg.noise_beta_beta)
-        self.noise_s = float(cfg.noise_s)
-        self.num_timestep_buckets = int(cfg.num_timestep_buckets)
-        self.block = block = str(cfg.block)
-        dropout = float(cfg.dropout)
+        self.cond_dim = int(cond_dim)
+        # the head's settings: read from self.config, never copied onto the module
+        self.config = cfg = typed_section(ActionHeadConfig, cfg)
+        hidden_dim, num_heads = cfg.hidden_dim, cfg.num_heads
 
         # Condition Z_t: LayerNorm + projection, once per forward.
         self.cond_norm = nn.LayerNorm(cond_dim)
@@ -185,15 +172,15 @@ class FlowMatchingActionHead(nn.Module):
 
         # State s_t -> one token.
         self.state_encoder = nn.Sequential(
-            nn.Linear(state_dim, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, hidden_dim)
+            nn.Linear(cfg.state_dim, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, hidden_dim)
         )
 
         # Noisy action tokens: W1(a) ++ sin(tau) -> W2 -> SiLU -> W3.
-        self.action_w1 = nn.Linear(action_dim, hidden_dim)
+        self.action_w1 = nn.Linear(cfg.action_dim, hidden_dim)
         self.action_w2 = nn.Linear(2 * hidden_dim, hidden_dim)
         self.action_w3 = nn.Linear(hidden_dim, hidden_dim)
-        self.action_pos_emb = nn.Parameter(torch.randn(chunk_size, hidden_dim) * 0.02)
-        self.future_tokens = nn.Parameter(torch.randn(num_future_tokens, hidden_dim) * 0.02)
+        self.action_pos_emb = nn.Parameter(torch.randn(cfg.chunk_size, hidden_dim) * 0.02)
+        self.future_tokens = nn.Parameter(torch.randn(cfg.num_future_tokens, hidden_dim) * 0.02)
 
         # Timestep embedding driving AdaLN.
         self.timestep_encoder = nn.Sequential(
@@ -201,18 +188,18 @@ class FlowMatchingActionHead(nn.Module):
         )
 
         self.blocks = nn.ModuleList(
-            BLOCKS[block](hidden_dim, num_heads, dropout, cross_attention=(i % 2 == 0)) for i in range(num_layers)
+            BLOCKS[cfg.block](hidden_dim, num_heads, cfg.dropout, cross_attention=(i % 2 == 0)) for i in range(cfg.num_layers)
         )
 
         # output: LN, then (shift, scale) modulation from the timestep embedding, then Linear
         self.norm_out = nn.LayerNorm(hidden_dim, elementwise_affine=False, eps=1e-6)
         self.adaln_out = nn.Sequential(nn.SiLU(), nn.Linear(hidden_dim, 2 * hidden_dim))
-        if block == "adaln_zero":
+        if cfg.block == "adaln_zero":
             nn.init.zeros_(self.adaln_out[1].weight)
             nn.init.zeros_(self.adaln_out[1].bias)
-        self.proj_out = nn.Linear(hidden_dim, output_dim)
+        self.proj_out = nn.Linear(hidden_dim, cfg.output_dim)
         self.action_decoder = nn.Sequential(
-            nn.Linear(output_dim, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, action_dim)
+            nn.Linear(cfg.output_dim, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, cfg.action_dim)
         )
 
     # ------------------------------------------------------------------ validation
@@ -233,12 +220,12 @@ class FlowMatchingActionHead(nn.Module):
         if cond_mask.device.type == "cpu" and not bool(cond_mask.any(dim=1).all()):
             bad = (~cond_mask.any(dim=1)).nonzero().flatten().tolist()
             raise ValueError(f"cond_mask has rows with no valid condition token (batch indices {bad})")
-        if not isinstance(state, Tensor) or tuple(state.shape) != (b, self.state_dim):
-            raise ValueError(f"state must have shape [B, state_dim]=[{b}, {self.state_dim}], got {_shape(state)}")
+        if not isinstance(state, Tensor) or tuple(state.shape) != (b, self.config.state_dim):
+            raise ValueError(f"state must have shape [B, state_dim]=[{b}, {self.config.state_dim}], got {_shape(state)}")
         return b
 
     def _check_chunk(self, name: str, x: Tensor, b: int) -> None:
-        expected = (b, self.chunk_size, self.action_dim)
+        expected = (b, self.config.chunk_size, self.config.action_dim)
         if not isinstance(x, Tensor) or tuple(x.shape) != expected:
             raise ValueError(
                 f"{name} must have shape [B, chunk_size, action_dim]={list(expected)}, got {_shape(x)}"
@@ -252,19 +239,19 @@ class FlowMatchingActionHead(nn.Module):
         and honours ``generator``. For a general Beta the draw goes through
         ``torch.distributions.Beta`` and ``generator`` is ignored (global RNG).
         """
-        if self.noise_beta_beta == 1.0:
+        if self.config.noise_beta_beta == 1.0:
             u = torch.rand(batch_size, device=device, generator=generator)
-            beta = u.pow(1.0 / self.noise_beta_alpha)
+            beta = u.pow(1.0 / self.config.noise_beta_alpha)
         else:
             dist = torch.distributions.Beta(
-                torch.tensor(self.noise_beta_alpha, device=device), torch.tensor(self.noise_beta_beta, device=device)
+                torch.tensor(self.config.noise_beta_alpha, device=device), torch.tensor(self.config.noise_beta_beta, device=device)
             )
             beta = dist.sample((batch_size,))
-        t = (self.noise_s - beta) / self.noise_s
+        t = (self.config.noise_s - beta) / self.config.noise_s
         return t.clamp(0.0, 1.0)
 
     def _time_buckets(self, t: Tensor) -> Tensor:
-        return (t * self.num_timestep_buckets).floor().clamp(0, self.num_timestep_buckets - 1)
+        return (t * self.config.num_timestep_buckets).floor().clamp(0, self.config.num_timestep_buckets - 1)
 
     # ------------------------------------------------------------------ network
     def velocity(self, noisy_actions: Tensor, t: Tensor, cond: Tensor, cond_mask: Tensor, state: Tensor) -> Tensor:
@@ -313,12 +300,12 @@ class FlowMatchingActionHead(nn.Module):
         bucket indices up to 1000 and frequencies down to 1e-4 do not survive bf16) before the cast."""
         wdtype = self.weight_dtype
         b = noisy_actions.shape[0]
-        tau = sinusoidal_embedding(self._time_buckets(t.float()), self.hidden_dim).to(wdtype)
+        tau = sinusoidal_embedding(self._time_buckets(t.float()), self.config.hidden_dim).to(wdtype)
         temb = per_sample(self.timestep_encoder, tau)
 
         state_tok = per_sample(self.state_encoder, state.to(wdtype))[:, None, :]
         a = self.action_w1(noisy_actions.to(wdtype))
-        a = torch.cat([a, tau[:, None, :].expand(-1, self.chunk_size, -1)], dim=-1)
+        a = torch.cat([a, tau[:, None, :].expand(-1, self.config.chunk_size, -1)], dim=-1)
         a = self.action_w3(F.silu(self.action_w2(a))) + self.action_pos_emb[None]
         future = self.future_tokens[None].expand(b, -1, -1)
         x = torch.cat([state_tok, future, a], dim=1)
@@ -327,7 +314,7 @@ class FlowMatchingActionHead(nn.Module):
 
         shift, scale = per_sample(self.adaln_out, temb)[:, None, :].chunk(2, dim=-1)
         x = self.proj_out(self.norm_out(x) * (1.0 + scale) + shift)
-        return self.action_decoder(x[:, -self.chunk_size :])
+        return self.action_decoder(x[:, -self.config.chunk_size :])
 
     # ------------------------------------------------------------------ training
     def forward(
@@ -349,7 +336,7 @@ class FlowMatchingActionHead(nn.Module):
         """
         b = self._check_cond(cond, cond_mask, state)
         self._check_chunk("actions", actions, b)
-        h, d = self.chunk_size, self.action_dim
+        h, d = self.config.chunk_size, self.config.action_dim
         device = actions.device
 
         if action_mask is None:
@@ -373,7 +360,7 @@ class FlowMatchingActionHead(nn.Module):
             dim_mask = action_dim_mask.expand(b, d) if action_dim_mask.dim() == 1 else action_dim_mask
         valid = step_mask[:, :, None] & dim_mask[:, None, :]  # [B, H, D]
 
-        r = self.repeated_diffusion_steps
+        r = self.config.repeated_diffusion_steps
         # the condition's projection and every cross-attention block's K/V depend on the sample, not
         # on its (noise, t) draws: computed once per sample and repeated, not once per draw
         context = self.condition(cond, cond_mask)
@@ -432,13 +419,13 @@ class FlowMatchingActionHead(nn.Module):
         The module's train/eval mode is left to the caller.
         """
         b = self._check_cond(cond, cond_mask, state)
-        n_steps = self.num_inference_steps if num_steps is None else int(num_steps)
+        n_steps = self.config.num_inference_steps if num_steps is None else int(num_steps)
         if n_steps < 1:
             raise ValueError(f"num_steps must be >= 1, got {num_steps}")
         check_noise_scale(noise_scale)
-        scale = self.noise_scale if noise_scale is None else float(noise_scale)
+        scale = self.config.noise_scale if noise_scale is None else float(noise_scale)
         if noise is None:
-            x = torch.randn(b, self.chunk_size, self.action_dim, device=cond.device, dtype=torch.float32,
+            x = torch.randn(b, self.config.chunk_size, self.config.action_dim, device=cond.device, dtype=torch.float32,
                             generator=generator)
         else:
             self._check_chunk("noise", noise, b)

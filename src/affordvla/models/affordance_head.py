@@ -15,6 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from affordvla.config.checks import check_affordance_head
+from affordvla.config.options import typed_section
 from affordvla.config.schema import AffordanceHeadConfig
 
 __all__ = ["sincos_2d_position_embedding", "TwoWayAffordanceDecoder"]
@@ -106,13 +107,14 @@ class TwoWayAffordanceDecoder(nn.Module):
         ``num_queries`` is the backbone's); ``query_dim`` / ``patch_dim``: the widths of A_t / P_t."""
         super().__init__()
         check_affordance_head(cfg)
-        dim, num_layers, num_heads, mlp_dim = int(cfg.dim), int(cfg.num_layers), int(cfg.num_heads), int(cfg.mlp_dim)
+        # the head's settings: read from self.config, never copied onto the module
+        self.config = cfg = typed_section(AffordanceHeadConfig, cfg)
+        dim, num_heads = cfg.dim, cfg.num_heads
         self.query_dim = query_dim
         self.patch_dim = patch_dim
-        self.dim = dim
         self.query_proj = nn.Linear(query_dim, dim)
         self.patch_proj = nn.Linear(patch_dim, dim)
-        self.blocks = nn.ModuleList(_TwoWayBlock(dim, num_heads, mlp_dim) for _ in range(num_layers))
+        self.blocks = nn.ModuleList(_TwoWayBlock(dim, num_heads, cfg.mlp_dim) for _ in range(cfg.num_layers))
         self.final_norm_q = nn.LayerNorm(dim)
         self.final_norm_p = nn.LayerNorm(dim)
         self.final_attn = nn.MultiheadAttention(dim, num_heads, batch_first=True)
@@ -128,7 +130,7 @@ class TwoWayAffordanceDecoder(nn.Module):
         if pe is None:
             if len(self._pe_cache) >= 16:  # bound the cache if many grids/devices are seen
                 self._pe_cache.clear()
-            pe = sincos_2d_position_embedding(key[0], key[1], self.dim, device=device, dtype=dtype)
+            pe = sincos_2d_position_embedding(key[0], key[1], self.config.dim, device=device, dtype=dtype)
             self._pe_cache[key] = pe
         return pe
 
@@ -163,5 +165,5 @@ class TwoWayAffordanceDecoder(nn.Module):
         e = self.mask_mlp(self.query_out_norm(q).mean(dim=1))  # [B, dim] mask embedding
         # the logits' dot product is an fp32 island: a bf16 sum over `dim` products would quantise
         # the logits that top-k ranks and the BCE reads
-        logits = torch.einsum("bd,bnd->bn", e.float(), self.patch_out_norm(p).float()) / math.sqrt(self.dim)
+        logits = torch.einsum("bd,bnd->bn", e.float(), self.patch_out_norm(p).float()) / math.sqrt(self.config.dim)
         return logits.reshape(-1, gh, gw)

@@ -12,9 +12,12 @@ True for that row. Outputs are therefore never NaN.
 Logits/masks may be given flat ``[B, N]`` or as a grid ``[B, gh, gw]`` (flattened in raster
 order).
 
-Every strategy and the embedder take the ``pooling`` section (a
-:class:`~affordvla.config.schema.PoolingConfig` or the composed config's node) and read their keys
-from it; :func:`build_pooling` checks the section once (:func:`affordvla.config.checks.check_pooling`).
+Each strategy takes its own config class (``config_class``: its keys only, e.g.
+:class:`~affordvla.config.schema.TopKPoolingConfig`), registered under the same name in
+:data:`POOLING` and :data:`affordvla.config.schema.POOLING_CONFIGS`; the embedder takes the whole
+``pooling`` section and :func:`build_pooling` picks the chosen strategy's keys out of it
+(:func:`affordvla.config.schema.strategy_config`) after checking it once
+(:func:`affordvla.config.checks.check_pooling`).
 """
 
 from __future__ import annotations
@@ -27,7 +30,15 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from affordvla.config.checks import check_pooling
-from affordvla.config.schema import PoolingConfig
+from affordvla.config.schema import (
+    POOLING_CONFIGS,
+    HardPoolingConfig,
+    PoolingConfig,
+    SoftPoolingConfig,
+    TopKPoolingConfig,
+    embedder_config,
+    pick_section,
+)
 from affordvla.models.invariance import per_sample
 from affordvla.registry import Registry
 from affordvla.utils.dtypes import Fp32Buffers
@@ -91,12 +102,18 @@ def _region_mean(features: Tensor, selected: Tensor) -> PoolingOutput:
 class MaskPooling(nn.Module):
     """Base class: pools P_t ``[B, N, C]`` to ``[B, C]`` with predicted logits G_t or a given mask.
 
-    ``differentiable`` says whether gradients reach the logits G_t. A strategy's ``__init__`` takes
-    the pooling section and reads the keys it uses (a new strategy declares them in PoolingConfig
-    and checks them in :func:`affordvla.config.checks.check_pooling`).
+    ``differentiable`` says whether gradients reach the logits G_t. ``config_class`` is the
+    strategy's own config (its keys and their check, in :mod:`affordvla.config.schema`, listed in
+    ``POOLING_CONFIGS`` under the strategy's name); the strategy is built from an instance of it or
+    from the whole ``pooling`` section, whose keys it picks, and reads them from ``self.config``.
     """
 
     differentiable: bool = False
+    config_class: type
+
+    def __init__(self, cfg: Any) -> None:
+        super().__init__()
+        self.config = pick_section(self.config_class, cfg)
 
     def forward(self, features: Tensor, logits: Tensor) -> PoolingOutput:  # pragma: no cover - abstract
         """Pool ``features [B, N, C]`` with predicted ``logits [B, N]`` (G_t)."""
@@ -122,17 +139,14 @@ class HardRegionPooling(MaskPooling):
     """Binary region ``sigmoid(G_t) > threshold``; mean of P_t inside. No gradient to G_t."""
 
     differentiable = False
-
-    def __init__(self, cfg: PoolingConfig) -> None:
-        super().__init__()
-        self.threshold = float(cfg.threshold)
+    config_class = HardPoolingConfig
 
     def forward(self, features: Tensor, logits: Tensor) -> PoolingOutput:
         logits = _check_inputs(features, logits, "logits")
-        return _region_mean(features, torch.sigmoid(logits.detach().float()) > self.threshold)
+        return _region_mean(features, torch.sigmoid(logits.detach().float()) > self.config.threshold)
 
     def extra_repr(self) -> str:
-        return f"threshold={self.threshold}"
+        return f"threshold={self.config.threshold}"
 
 
 @POOLING.register("soft")
@@ -145,25 +159,21 @@ class DenseSoftPooling(MaskPooling):
     """
 
     differentiable = True
-
-    def __init__(self, cfg: PoolingConfig) -> None:
-        super().__init__()
-        self.normalization = str(cfg.normalization)
-        self.tau = float(cfg.tau)
+    config_class = SoftPoolingConfig
 
     def forward(self, features: Tensor, logits: Tensor) -> PoolingOutput:
         logits = _check_inputs(features, logits, "logits")
         g = logits.to(torch.promote_types(logits.dtype, torch.float32))
-        if self.normalization == "sigmoid":
+        if self.config.normalization == "sigmoid":
             w = torch.softmax(F.logsigmoid(g), dim=-1)
         else:
-            w = torch.softmax(g / self.tau, dim=-1)
+            w = torch.softmax(g / self.config.tau, dim=-1)
         pooled = torch.bmm(w.unsqueeze(1), features.to(w.dtype)).squeeze(1).to(features.dtype)
         empty = torch.zeros(features.shape[0], dtype=torch.bool, device=features.device)
         return PoolingOutput(pooled=pooled, weights=w.detach(), empty=empty)
 
     def extra_repr(self) -> str:
-        return f"normalization={self.normalization!r}, tau={self.tau}"
+        return f"normalization={self.config.normalization!r}, tau={self.config.tau}"
 
 
 @POOLING.register("topk_st")
@@ -179,32 +189,28 @@ class TopKStraightThroughPooling(MaskPooling):
     """
 
     differentiable = True
-
-    def __init__(self, cfg: PoolingConfig) -> None:
-        super().__init__()
-        self.k = int(cfg.k)
-        self.tau = float(cfg.tau)
+    config_class = TopKPoolingConfig
 
     def forward(self, features: Tensor, logits: Tensor) -> PoolingOutput:
         logits = _check_inputs(features, logits, "logits")
         n = logits.shape[1]
-        if self.k > n:
-            raise ValueError(f"top-k pooling needs k <= N, got k={self.k} > N={n}")
-        idx = logits.detach().topk(self.k, dim=-1).indices  # [B, k]
+        if self.config.k > n:
+            raise ValueError(f"top-k pooling needs k <= N, got k={self.config.k} > N={n}")
+        idx = logits.detach().topk(self.config.k, dim=-1).indices  # [B, k]
         m_hard = torch.zeros(logits.shape, dtype=torch.float32, device=logits.device).scatter_(-1, idx, 1.0)
         gathered = features.gather(1, idx.unsqueeze(-1).expand(-1, -1, features.shape[-1]))  # [B, k, C]
         pooled = gathered.mean(dim=1)
         if self.training and torch.is_grad_enabled() and logits.requires_grad:
             dtype = torch.promote_types(torch.promote_types(logits.dtype, features.dtype), torch.float32)
             with torch.autocast(device_type=logits.device.type, enabled=False):
-                q = self.k * torch.softmax(logits.to(dtype) / self.tau, dim=-1)  # [B, N]
-                surrogate = torch.bmm((q - q.detach()).unsqueeze(1), features.to(dtype)).squeeze(1) / self.k
+                q = self.config.k * torch.softmax(logits.to(dtype) / self.config.tau, dim=-1)  # [B, N]
+                surrogate = torch.bmm((q - q.detach()).unsqueeze(1), features.to(dtype)).squeeze(1) / self.config.k
             pooled = (pooled.to(dtype) + surrogate).to(features.dtype)  # value: exactly the hard mean
         empty = torch.zeros(features.shape[0], dtype=torch.bool, device=features.device)
-        return PoolingOutput(pooled=pooled, weights=m_hard / self.k, empty=empty)
+        return PoolingOutput(pooled=pooled, weights=m_hard / self.config.k, empty=empty)
 
     def extra_repr(self) -> str:
-        return f"k={self.k}, tau={self.tau}"
+        return f"k={self.config.k}, tau={self.config.tau}"
 
 
 class AffordanceEmbedder(Fp32Buffers):
@@ -224,28 +230,27 @@ class AffordanceEmbedder(Fp32Buffers):
 
     def __init__(self, cfg: PoolingConfig, *, vis_dim: int, llm_dim: int, grid: tuple[int, int] | None = None) -> None:
         super().__init__()
-        pooling = build_pooling(cfg)
-        self.position_weights = str(cfg.position_weights)
-        if cfg.position_frequencies and grid is None:
+        self.pooling = build_pooling(cfg)
+        #: the embedder's own keys (position_frequencies, position_weights), read from here
+        self.config = embedder_config(cfg)
+        if self.config.position_frequencies and grid is None:
             raise ValueError("pooling.position_frequencies > 0 needs the patch grid")
-        self.pooling = pooling
-        self.position_frequencies = int(cfg.position_frequencies)
-        self.w_aff = nn.Linear(vis_dim + 4 * self.position_frequencies, llm_dim)
-        if self.position_frequencies:
+        self.w_aff = nn.Linear(vis_dim + 4 * self.config.position_frequencies, llm_dim)
+        if self.config.position_frequencies:
             gh, gw = grid
             rows = (torch.arange(gh, dtype=torch.float32) + 0.5) / gh * 2 - 1
             cols = (torch.arange(gw, dtype=torch.float32) + 0.5) / gw * 2 - 1
             coords = torch.stack(torch.meshgrid(rows, cols, indexing="ij"), dim=-1).reshape(gh * gw, 2)
             self.register_buffer("coords", coords, persistent=False)
-            self.register_buffer("freqs", (2.0 ** torch.arange(self.position_frequencies)) * torch.pi, persistent=False)
+            self.register_buffer("freqs", (2.0 ** torch.arange(self.config.position_frequencies)) * torch.pi, persistent=False)
 
     def _embed(self, out: PoolingOutput, soft: Tensor | None = None) -> Tensor:
         x = out.pooled
-        if self.position_frequencies:
+        if self.config.position_frequencies:
             if out.weights.shape[1] != self.coords.shape[0]:
                 raise ValueError(f"pooling weights cover {out.weights.shape[1]} patches; the position grid has {self.coords.shape[0]}")
             weights = out.weights.to(self.coords.dtype)
-            if self.position_weights == "mask" and soft is not None:
+            if self.config.position_weights == "mask" and soft is not None:
                 soft = soft.detach().flatten(1).to(self.coords.dtype)
                 total = soft.sum(dim=1, keepdim=True)
                 # an all-zero mask has no centroid of its own: keep the selection's (the fallback's)
@@ -259,13 +264,13 @@ class AffordanceEmbedder(Fp32Buffers):
     def from_logits(self, features: Tensor, logits: Tensor) -> tuple[Tensor, PoolingOutput]:
         """r_t = W_aff(pool(P_t, G_t)) with the predicted logits."""
         out = self.pooling(features, logits)
-        soft = torch.sigmoid(logits.float()) if self.position_weights == "mask" else None
+        soft = torch.sigmoid(logits.float()) if self.config.position_weights == "mask" else None
         return self._embed(out, soft), out
 
     def from_mask(self, features: Tensor, mask: Tensor) -> tuple[Tensor, PoolingOutput]:
         """r_t = W_aff(region mean of P_t under a given mask)."""
         out = self.pooling.pool_mask(features, mask)
-        return self._embed(out, mask.float() if self.position_weights == "mask" else None), out
+        return self._embed(out, mask.float() if self.config.position_weights == "mask" else None), out
 
 
 def build_pooling(cfg: PoolingConfig) -> MaskPooling:
@@ -274,3 +279,8 @@ def build_pooling(cfg: PoolingConfig) -> MaskPooling:
     cls = POOLING.get(cfg.name)
     check_pooling(cfg)
     return cls(cfg)
+
+
+if {n: POOLING.get(n).config_class for n in POOLING.names()} != POOLING_CONFIGS:
+    raise ImportError(f"pooling strategies {sorted(POOLING.names())} and their config classes differ from "
+                      f"affordvla.config.schema.POOLING_CONFIGS {POOLING_CONFIGS}")

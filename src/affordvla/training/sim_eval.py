@@ -54,6 +54,7 @@ from typing import Any, Iterable, Sequence
 import lightning as L
 import torch
 
+from affordvla.config.options import typed_section
 from affordvla.config.schema import SimEvalConfig
 from affordvla.utils.proc import forget_at_exit, guarded_argv, kill_at_exit, kill_process_group, open_log, spawn, tail
 
@@ -170,22 +171,13 @@ class SimEvalCallback(L.Callback):
         """``cfg``: the ``callbacks.sim_eval`` section (a :class:`~affordvla.config.schema.SimEvalConfig`
         or its composed DictConfig; None: the defaults). ``kill_grace_s`` and ``poll_interval_s``
         are the supervisor's timings (tests shorten them)."""
-        cfg = SimEvalConfig() if cfg is None else cfg
+        # the callback's settings: read from self.config, never copied onto the callback
+        self.config = cfg = typed_section(SimEvalConfig, SimEvalConfig() if cfg is None else cfg)
         if cfg.every_n_steps < 1 or cfg.trials < 1 or cfg.workers < 1 or cfg.max_concurrent < 1 or cfg.timeout_s <= 0:
             raise ValueError("every_n_steps, trials, workers, max_concurrent must be >= 1 and timeout_s > 0")
         self.run_dir = Path(run_dir) if run_dir is not None else None
-        self.every_n_steps = int(cfg.every_n_steps)
-        self.at_end = bool(cfg.at_end)
-        self.sim = str(cfg.sim)
-        self.trials = int(cfg.trials)
-        self.workers = int(cfg.workers)
-        self.seed = int(cfg.seed)
-        self.timeout_s = float(cfg.timeout_s)
-        self.max_concurrent = int(cfg.max_concurrent)
+        #: the evaluator's command line (cfg.command, or python -m affordvla.evaluate)
         self.command = list(cfg.command) if cfg.command else default_command()
-        self.overrides = [str(o) for o in cfg.overrides]
-        self.env = {str(k): str(v) for k, v in (cfg.env or {}).items()}
-        self.weights_only = bool(cfg.weights_only)
         self.kill_grace_s = float(kill_grace_s)
         self.poll_interval_s = float(poll_interval_s)
         self._evaluated: dict[int, str] = {}  # step -> final status
@@ -217,12 +209,12 @@ class SimEvalCallback(L.Callback):
         return [
             *self.command,
             f"checkpoint={ev.checkpoint}",
-            f"sim={self.sim}",
-            f"trials={self.trials}",
-            f"workers={self.workers}",
+            f"sim={self.config.sim}",
+            f"trials={self.config.trials}",
+            f"workers={self.config.workers}",
             f"out={ev.out}",
-            f"seed={self.seed}",
-            *self.overrides,
+            f"seed={self.config.seed}",
+            *self.config.overrides,
         ]
 
     @property
@@ -267,7 +259,7 @@ class SimEvalCallback(L.Callback):
         if self._disabled_reason:
             return
         step = trainer.global_step
-        if step > 0 and step % self.every_n_steps == 0:
+        if step > 0 and step % self.config.every_n_steps == 0:
             self._save_and_submit(trainer, step)
         if trainer.is_global_zero:
             self._poll(trainer)
@@ -278,7 +270,7 @@ class SimEvalCallback(L.Callback):
             self._poll(trainer)  # long validations: timeouts still apply
 
     def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        if self._disabled_reason or not self.at_end:
+        if self._disabled_reason or not self.config.at_end:
             return
         step = trainer.global_step
         if step > 0:
@@ -287,7 +279,7 @@ class SimEvalCallback(L.Callback):
     def on_fit_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if trainer.is_global_zero and (self._running or self._queue):
             log.info("sim eval: waiting for %d evaluation(s) (steps %s; each up to timeout_s=%g)",
-                     len(self._running) + len(self._queue), self.pending_steps, self.timeout_s)
+                     len(self._running) + len(self._queue), self.pending_steps, self.config.timeout_s)
             self._drain(trainer, launch_queued=True)
         self._abort_all(trainer, "left running at the end of fit")
 
@@ -335,14 +327,14 @@ class SimEvalCallback(L.Callback):
             return
         self._saved_steps.add(step)
         path = self.checkpoint_path(step)
-        trainer.save_checkpoint(str(path), weights_only=self.weights_only)  # every rank: collective
+        trainer.save_checkpoint(str(path), weights_only=self.config.weights_only)  # every rank: collective
         if not trainer.is_global_zero:
             return
         ev = _Eval(step, path, self.out_dir(step))
         self._queue.append(ev)
-        if len(self._running) >= self.max_concurrent:
+        if len(self._running) >= self.config.max_concurrent:
             log.info("sim eval: step %d queued behind running evaluation(s) of step(s) %s (max_concurrent=%d)",
-                     step, [e.step for e in self._running], self.max_concurrent)
+                     step, [e.step for e in self._running], self.config.max_concurrent)
             if len(self._queue) >= 2 and not self._warned_behind:
                 self._warned_behind = True
                 warnings.warn(
@@ -358,7 +350,7 @@ class SimEvalCallback(L.Callback):
             shutil.rmtree(ev.out)
         ev.out.mkdir(parents=True)
         cmd = self.eval_command(ev)
-        env = {**os.environ, **self.env}
+        env = {**os.environ, **self.config.env}
         with open_log(ev.log_path, f"# affordvla sim eval of step {ev.step}: {' '.join(cmd)}") as logf:
             try:  # the guard leads the evaluator's process group: see the module docstring
                 ev.proc = spawn(guarded_argv(cmd, os.getpid(), self.kill_grace_s), logf, env=env, stdin=subprocess.DEVNULL)
@@ -379,9 +371,9 @@ class SimEvalCallback(L.Callback):
             assert ev.proc is not None and ev.started_at is not None
             rc = ev.proc.poll()
             if rc is None:
-                if now - ev.started_at > self.timeout_s:
+                if now - ev.started_at > self.config.timeout_s:
                     self._stop(ev)
-                    self._finish(trainer, ev, "timeout", f"ran past timeout_s={self.timeout_s:g}; killed with its process group")
+                    self._finish(trainer, ev, "timeout", f"ran past timeout_s={self.config.timeout_s:g}; killed with its process group")
                 continue
             self._stop(ev)  # reaped: kill anything it left behind in its group
             if rc != 0:
@@ -393,7 +385,7 @@ class SimEvalCallback(L.Callback):
                 self._finish(trainer, ev, "failed", f"exited 0 but {exc}", returncode=rc)
                 continue
             self._finish(trainer, ev, "ok", None, returncode=rc, results=res)
-        while launch and self._queue and len(self._running) < self.max_concurrent:
+        while launch and self._queue and len(self._running) < self.config.max_concurrent:
             self._launch(trainer, self._queue.pop(0))
 
     def _drain(self, trainer: L.Trainer, launch_queued: bool) -> None:
