@@ -238,7 +238,9 @@ def ablation_figure(table, results, path: Path, sim: str | None = None, setting:
     ax.set_ylim(0, 118)
     ax.set_yticks(range(0, 101, 20))
     ax.set_ylabel("success rate (%)")
-    ax.set_title(f"{table.title}" + (f" ({setting})" if setting else ""), fontsize=9)
+    # wrapped to the figure's width (~0.11 inch per character at 9 pt): a long setting is not clipped
+    width = max(40, int((1.9 * len(labels) + 1.5) / 0.11))
+    ax.set_title(textwrap.fill(f"{table.title}" + (f" ({setting})" if setting else ""), width), fontsize=9)
     ax.legend(fontsize=7, loc="upper left", ncol=2, frameon=False)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
