@@ -26,8 +26,7 @@ from affordvla.config.schema import (
     NORMALIZATION_MODES,
     NORMALIZATION_STATS,
     RESUME_MODES,
-    embedder_config,
-    strategy_config,
+    check_pooling,  # noqa: F401  (declared with the pooling classes; the components import it from here)
 )
 from affordvla.config.options import choice
 from affordvla.errors import ConfigError
@@ -74,15 +73,6 @@ def check_run(cfg: Any) -> None:
                               "(bf16 weights, as on a GPU; ~2.5x slower than 32-true here) or 32-true")
     if t.accumulate_grad_batches < 1:
         raise ConfigError(f"trainer.accumulate_grad_batches={t.accumulate_grad_batches} must be >= 1")
-
-
-def check_pooling(p: Any, key: str = "pooling") -> None:
-    """The pooling section: the chosen strategy's own keys (its config class's ``check``) and the
-    embedder's position keys. The strategy name itself is a registry choice
-    (:func:`affordvla.training.checks.check_fit_config`), and k against the patch grid needs the
-    vision spec (there too)."""
-    strategy_config(p).check(key)
-    embedder_config(p).check(key)
 
 
 def check_backbone(cfg: Any) -> None:

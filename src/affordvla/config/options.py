@@ -25,26 +25,34 @@ def option(default: Any = MISSING, help: str = "", *, choices: Sequence[str] | C
     return field(default=default, metadata=md)
 
 
-def typed_section(cls: type, section: Any) -> Any:
+def typed_section(cls: type, section: Any, *, subset: bool = False) -> Any:
     """``section`` as an instance of the dataclass ``cls``: a component's own typed copy of its
-    config section, given the dataclass itself, the composed config's node or a mapping. A component
-    keeps it as ``self.config`` and reads every setting from there, so no setting is restated as
-    an attribute of its own."""
+    config section, given an instance of ``cls``, the composed config's node, another dataclass or
+    a mapping. A component keeps it as ``self.config`` and reads every setting from there, so no
+    setting is restated as an attribute of its own.
+
+    ``subset=True``: ``section`` is wider (the whole ``pooling`` node for one strategy's keys) and
+    must hold every key of ``cls``; its other keys are ignored. Otherwise a key that ``cls`` lacks
+    is an error, and a missing one takes its default."""
     if not is_dataclass(cls):
         raise TypeError(f"typed_section: {cls!r} is not a dataclass")
-    if isinstance(section, cls):
+    if type(section) is cls:
         return replace(section)
     if OmegaConf.is_config(section):
         section = OmegaConf.to_object(section)
-        if isinstance(section, cls):
+        if type(section) is cls:
             return section
-    if isinstance(section, Mapping):
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(section) - names)
-        if unknown:
-            raise TypeError(f"{cls.__name__}: unknown keys {unknown}; valid keys: {sorted(names)}")
-        return cls(**section)
-    raise TypeError(f"{cls.__name__}: expected a {cls.__name__}, a config node or a mapping, got {type(section).__name__}")
+    if is_dataclass(section) and not isinstance(section, type):
+        section = {f.name: getattr(section, f.name) for f in fields(section)}
+    if not isinstance(section, Mapping):
+        raise TypeError(f"{cls.__name__}: expected a {cls.__name__}, a config node or a mapping, got {type(section).__name__}")
+    names = [f.name for f in fields(cls)]
+    if subset:
+        return cls(**{n: section[n] for n in names})
+    unknown = sorted(set(section) - set(names))
+    if unknown:
+        raise TypeError(f"{cls.__name__}: unknown keys {unknown}; valid keys: {sorted(names)}")
+    return cls(**section)
 
 
 def choice(key: str, value: Any, valid: Iterable[Any]) -> None:

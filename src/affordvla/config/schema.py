@@ -17,7 +17,7 @@ from typing import Any, Dict, List, Optional
 
 from omegaconf import MISSING
 
-from affordvla.config.options import choice, option
+from affordvla.config.options import choice, option, typed_section
 from affordvla.errors import ConfigError
 
 
@@ -234,16 +234,6 @@ def _shared_keys_agree(classes: tuple) -> None:
             seen.setdefault(f.name, f)
 
 
-def pick_section(cls: type, section: Any) -> Any:
-    """An instance of the dataclass ``cls`` with its keys read from ``section``: an instance of
-    ``cls`` itself, or a wider section (a dataclass, a config node or a dict) that holds them."""
-    if type(section) is cls:
-        return section
-    if isinstance(section, dict):
-        return cls(**{f.name: section[f.name] for f in fields(cls)})
-    return cls(**{f.name: getattr(section, f.name) for f in fields(cls)})
-
-
 def strategy_config(section: Any) -> Any:
     """The chosen strategy's own config (an instance of ``POOLING_CONFIGS[section.name]``) from the
     ``pooling`` section (a :class:`PoolingConfig`, the composed node, a dict, or a strategy's own config)."""
@@ -252,17 +242,21 @@ def strategy_config(section: Any) -> Any:
     name = section["name"] if isinstance(section, dict) else section.name
     if name not in POOLING_CONFIGS:
         raise ConfigError(f"pooling.name={name!r} is not a valid choice; valid choices: {', '.join(POOLING_CONFIGS)}")
-    return pick_section(POOLING_CONFIGS[name], section)
+    return typed_section(POOLING_CONFIGS[name], section, subset=True)
 
 
 def embedder_config(section: Any) -> EmbedderConfig:
     """The embedder's keys of the ``pooling`` section."""
-    return pick_section(EmbedderConfig, section)
+    return typed_section(EmbedderConfig, section, subset=True)
 
 
-def _check_pooling(self: Any, key: str = "pooling") -> None:
-    strategy_config(self).check(key)
-    embedder_config(self).check(key)
+def check_pooling(p: Any, key: str = "pooling") -> None:
+    """The pooling section (a :class:`PoolingConfig`, its composed node or a dict): the chosen
+    strategy's own keys (its config class's ``check``) and the embedder's position keys. The
+    strategy name itself is a registry choice (:func:`affordvla.training.checks.check_fit_config`),
+    and k against the patch grid needs the vision spec (there too). Also ``PoolingConfig.check``."""
+    strategy_config(p).check(key)
+    embedder_config(p).check(key)
 
 
 _shared_keys_agree(tuple(POOLING_CONFIGS.values()))
@@ -273,7 +267,7 @@ PoolingConfig = dataclass(type("PoolingConfig", (EmbedderConfig, *reversed(POOLI
     "__doc__": "Mask pooling: ``hard`` (region), ``soft`` (dense), ``topk_st`` (sparse top-k straight-through). "
                "Every strategy's keys (POOLING_CONFIGS) and the embedder's (EmbedderConfig), derived from their "
                "classes; :func:`strategy_config` gives the chosen strategy's own.",
-    "check": _check_pooling,
+    "check": check_pooling,
 }))
 
 

@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from affordvla.config.checks import check_pooling
+from affordvla.config.options import typed_section
 from affordvla.config.schema import (
     POOLING_CONFIGS,
     HardPoolingConfig,
@@ -37,7 +38,6 @@ from affordvla.config.schema import (
     SoftPoolingConfig,
     TopKPoolingConfig,
     embedder_config,
-    pick_section,
 )
 from affordvla.models.invariance import per_sample
 from affordvla.registry import Registry
@@ -113,7 +113,7 @@ class MaskPooling(nn.Module):
 
     def __init__(self, cfg: Any) -> None:
         super().__init__()
-        self.config = pick_section(self.config_class, cfg)
+        self.config = typed_section(self.config_class, cfg, subset=True)
 
     def forward(self, features: Tensor, logits: Tensor) -> PoolingOutput:  # pragma: no cover - abstract
         """Pool ``features [B, N, C]`` with predicted ``logits [B, N]`` (G_t)."""
