@@ -80,6 +80,8 @@ ablate-tiny: setup
 # settings, 2 training seeds x 50 sim episodes per row (~2 h on 2 cores; rerunning continues where it
 # stopped); the table and results.json are copied to benchmarks/results/reproduce_cpu/
 REPRO_SEEDS ?= [0,1]
+# LIBERO runs trained at once (each with cores // REPRO_PARALLEL torch threads: ablate parallel=)
+REPRO_PARALLEL ?= 2
 reproduce-cpu: setup
 	$(PY) -m affordvla.ablate table=integration_cpu preset=cpu seeds=$(REPRO_SEEDS) runs_dir=runs/ablate; \
 	  rc=$$?; mkdir -p benchmarks/results/reproduce_cpu; \
@@ -100,11 +102,11 @@ libero-spatial-cpu: setup libero-venv
 # method and the no-affordance row on LIBERO-Object; tables, figures and results.json are copied to
 # benchmarks/results/reproduce_libero_cpu/ (hours on 2 cores; rerunning continues where it stopped)
 reproduce-libero-cpu: setup libero-venv
-	$(PY) -m affordvla.ablate table=integration_cpu preset=cpu_libero seeds=$(REPRO_SEEDS) runs_dir=runs/ablate_libero_spatial; \
+	$(PY) -m affordvla.ablate table=integration_cpu preset=cpu_libero seeds=$(REPRO_SEEDS) parallel=$(REPRO_PARALLEL) runs_dir=runs/ablate_libero_spatial; \
 	  rc=$$?; d=benchmarks/results/reproduce_libero_cpu; mkdir -p $$d/spatial $$d/object; \
 	  cp runs/ablate_libero_spatial/integration_cpu/table.md runs/ablate_libero_spatial/integration_cpu/results.json $$d/spatial/; \
 	  cp runs/ablate_libero_spatial/integration_cpu/figure.png $$d/spatial/ 2>/dev/null; \
-	  $(PY) -m affordvla.ablate table=integration_cpu preset=cpu_libero_object seeds=$(REPRO_SEEDS) \
+	  $(PY) -m affordvla.ablate table=integration_cpu preset=cpu_libero_object seeds=$(REPRO_SEEDS) parallel=$(REPRO_PARALLEL) \
 	    rows=[ablation_no_affordance,ablation_afford_vla] runs_dir=runs/ablate_libero_object; rc2=$$?; \
 	  cp runs/ablate_libero_object/integration_cpu/table.md runs/ablate_libero_object/integration_cpu/results.json $$d/object/; \
 	  cp runs/ablate_libero_object/integration_cpu/figure.png $$d/object/ 2>/dev/null; \

@@ -6,6 +6,8 @@ import json
 import re
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -294,7 +296,7 @@ def _fake_runs(monkeypatch, fail_rows=(), eval_successes=4):
     for rows in fail_rows); evaluate writes a results.json into out=."""
     calls: list[list[str]] = []
 
-    def fake(cmd, log_path, timeout_s, echo):
+    def fake(cmd, log_path, timeout_s, echo, env=None):
         calls.append(list(cmd))
         args = dict(a.split("=", 1) for a in cmd[3:] if "=" in a)
         log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -341,6 +343,58 @@ def test_failed_rows_are_marked_not_dropped_and_sim_results_pooled(tmp_path, cap
     assert calls == []
     assert (tmp_path / "runs" / "pooling" / "table.md").read_text() == md
     capsys.readouterr()
+
+
+def test_parallel_runs_train_n_at_once_with_their_share_of_the_threads(tmp_path, monkeypatch):
+    """parallel=2: two fits at a time (never more), each with OMP/MKL threads = cores // 2 unless the
+    caller set them; results stay in row x seed order and ablate.json records the environment."""
+    calls = _fake_runs(monkeypatch)
+    inner = A.run_logged
+    lock = threading.Lock()
+    live, peak, envs = [0], [0], []
+
+    def slow(cmd, log_path, timeout_s, echo, env=None):
+        with lock:
+            live[0] += 1
+            peak[0] = max(peak[0], live[0])
+            envs.append(env)
+        time.sleep(0.2)
+        try:
+            return inner(cmd, log_path, timeout_s, echo, env=env)
+        finally:
+            with lock:
+                live[0] -= 1
+
+    monkeypatch.setattr(A, "run_logged", slow)
+    monkeypatch.setattr(A.os, "cpu_count", lambda: 4)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setenv("MKL_NUM_THREADS", "3")
+    preset = tmp_path / "p.yaml"
+    preset.write_text("fit: [logger=csv]\nsim: pick_cube\ntrials: 5\nworkers: 1\n")
+    runs = tmp_path / "runs"
+    assert A.main(["table=pooling", f"preset={preset}", "seeds=[0,1]", f"runs_dir={runs}", "parallel=2"]) == 0
+    assert peak[0] == 2 and len([c for c in calls if c[2] == "affordvla.fit"]) == 6
+    assert all(e["OMP_NUM_THREADS"] == "2" and e["MKL_NUM_THREADS"] == "3" for e in envs)  # the caller's MKL kept
+    status = json.loads((runs / "pooling" / "ablation_pooling_hard" / "seed1" / "ablate.json").read_text())
+    assert status["parallel"] == 2 and status["env"] == {"OMP_NUM_THREADS": "2"}
+    results = json.loads((runs / "pooling" / "results.json").read_text())
+    assert [[r["seed"] for r in v] for v in results["rows"].values()] == [[0, 1]] * 3
+    # parallel=1 (the default): one at a time, the environment inherited untouched
+    calls.clear(), envs.clear()
+    peak[0] = 0
+    assert A.main(["table=pooling", f"preset={preset}", "seeds=[0,1]", f"runs_dir={runs}", "launch=all"]) == 0
+    assert peak[0] == 1 and envs and all(e is None for e in envs)
+
+
+def test_thread_env_divides_the_cores_and_keeps_what_the_caller_set(monkeypatch):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.delenv("MKL_NUM_THREADS", raising=False)
+    assert A.thread_env(1, cpus=2) == {}
+    assert A.thread_env(2, cpus=2) == {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    assert A.thread_env(3, cpus=2) == {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}  # never 0
+    assert A.thread_env(2, cpus=16) == {"OMP_NUM_THREADS": "8", "MKL_NUM_THREADS": "8"}
+    monkeypatch.setenv("OMP_NUM_THREADS", "4")
+    assert A.thread_env(2, cpus=16) == {"MKL_NUM_THREADS": "8"}
 
 
 def test_training_callback_result_is_reused_when_it_matches(tmp_path, monkeypatch):

@@ -7,6 +7,8 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -93,6 +95,42 @@ def test_ensure_dataset_reuses_a_matching_fingerprint(recorded, monkeypatch):
     assert len(lines) == 1 and "reusing" in lines[0]
     assert (out / "meta" / "info.json").stat().st_mtime_ns == before
     assert rec.main([f"out={out}", "episodes=4", "workers=1", "progress=false"]) == 0  # workers: not in the fingerprint
+
+
+def test_runs_needing_one_recording_take_turns_and_the_second_reuses_it(tmp_path, monkeypatch):
+    """Two ensure_dataset calls at once on one folder (ablate parallel=2): one records, the other
+    waits on the recording lock, then reuses the recording; nothing is left beside the dataset."""
+    out = tmp_path / "data" / "pick_cube"
+    cfg = rec.config_from({"out": str(out), "episodes": 2, "workers": 1, "progress": False})
+    recorded: list[str] = []
+
+    def fake_record(r, log):  # the real one needs the sim venv; this one only takes its time
+        recorded.append(threading.current_thread().name)
+        time.sleep(0.5)
+        (r.out / "meta").mkdir(parents=True)
+        (r.out / "meta" / "info.json").write_text("{}")
+        (r.out / rec.RECORD_META).write_text(json.dumps({"fingerprint": r.fingerprint, "episodes_kept": 2,
+                                                          "expert_success": {"rate": 1.0}}))
+        return r.out
+
+    monkeypatch.setattr(rec, "record", fake_record)
+    logs: dict[str, list[str]] = {"a": [], "b": []}
+    got: dict[str, Path] = {}
+
+    def call(name: str) -> None:
+        got[name] = rec.ensure_dataset(cfg, log=logs[name].append)
+
+    first = threading.Thread(target=call, args=("a",), name="a")
+    first.start()
+    while not recorded:
+        time.sleep(0.01)
+    second = threading.Thread(target=call, args=("b",), name="b")
+    second.start()
+    first.join(10), second.join(10)
+    assert recorded == ["a"] and got == {"a": out.absolute(), "b": out.absolute()}
+    assert "waiting for it" in logs["b"][0] and "reusing" in logs["b"][-1], logs["b"]
+    assert sorted(p.name for p in out.parent.iterdir()) == ["pick_cube"]
+    assert rec.lock_path(out).is_file() and rec.lock_path(out) != rec.lock_path(tmp_path / "other")
 
 
 def test_ensure_dataset_regenerates_a_mismatch_and_drops_failed_episodes(recorded, tmp_path):

@@ -11,8 +11,11 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
+
+import pytest
 
 from affordvla.utils import proc as P
 from tests.conftest import process_alive, processes_gone
@@ -155,3 +158,27 @@ def test_groups_registered_for_the_exit_are_killed_when_the_interpreter_exits(tm
         assert processes_gone(child, grandchild) and process_alive(forgotten)
     finally:
         os.killpg(forgotten, signal.SIGKILL)
+
+
+def test_run_parallel_keeps_order_bounds_concurrency_and_reraises():
+    lock, live, peak = threading.Lock(), [0], [0]
+
+    def work(x):
+        with lock:
+            live[0] += 1
+            peak[0] = max(peak[0], live[0])
+        time.sleep(0.05 * (5 - x))  # later items finish first
+        with lock:
+            live[0] -= 1
+        return x * x
+
+    assert P.run_parallel(work, list(range(5)), 2) == [0, 1, 4, 9, 16]
+    assert peak[0] == 2
+
+    def boom(x):
+        if x == 1:
+            raise ValueError("item 1")
+        return x
+
+    with pytest.raises(ValueError, match="item 1"):
+        P.run_parallel(boom, [0, 1, 2, 3], 2)

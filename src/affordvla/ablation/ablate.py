@@ -33,7 +33,11 @@ Every key is checked before any work (unknown keys and bad values exit 2 naming 
 valid options), and so is the composed config of every run about to be launched. Other keys:
 ``runs_dir``, ``trials``/``workers`` (override the preset's), ``rows=[...]`` (a subset, by row key
 or experiment), ``overrides=[...]`` (extra fit overrides), ``dry_run=true`` (print the plan and
-commands only), ``verbose=true`` (stream the subprocesses' output). Exit status: 0 every run
+commands only), ``verbose=true`` (stream the subprocesses' output), ``parallel=N`` (train N runs
+at once, each with ``cores // N`` torch threads: ``OMP_NUM_THREADS``/``MKL_NUM_THREADS`` in its
+environment unless already set; the tiny model's small matmuls do not use 2 threads well, so on 2
+cores two 1-thread runs train ~1.6x the steps/s of one 2-thread run; runs that record the same
+dataset take turns, the first one records it and the others reuse it). Exit status: 0 every run
 trained (and evaluated), 1 some failed, 2 invalid arguments or configs.
 """
 from __future__ import annotations
@@ -57,7 +61,7 @@ from affordvla.reporting.figures import ablation_figure
 from affordvla.reporting.tables import ABLATIONS, SeedResult, ablation_table
 from affordvla.training.resume_check import changed_values, covered, short_repr
 from affordvla.utils.io import atomic_write_text
-from affordvla.utils.proc import run_logged, tail
+from affordvla.utils.proc import run_logged, run_parallel, tail
 
 LAUNCH = ("missing", "never", "all")
 EVALUATE = ("missing", "never", "all")
@@ -106,6 +110,21 @@ class AblateConfig:
                                       default_factory=list)
     dry_run: bool = cli.option(False, "print the plan and the commands only")
     verbose: bool = cli.option(False, "stream the subprocesses' output")
+    parallel: int = cli.option(1, "runs trained at once, each with cores // parallel torch threads "
+                                  "(OMP_NUM_THREADS/MKL_NUM_THREADS, unless set); 1: one after the other")
+
+
+#: the thread-count variables a parallel run's environment sets (unless the caller's environment has them)
+THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def thread_env(parallel: int, cpus: int | None = None) -> dict[str, str]:
+    """The variables each of ``parallel`` concurrent runs gets: ``cpus // parallel`` threads (at least 1),
+    except those the caller set itself. Empty for ``parallel=1`` (the runs inherit the environment)."""
+    if parallel <= 1:
+        return {}
+    n = max(1, (cpus or os.cpu_count() or 1) // parallel)
+    return {k: str(n) for k in THREAD_VARS if k not in os.environ}
 
 
 # ============================================================================ config
@@ -180,7 +199,7 @@ def parse_args(argv: Sequence[str]) -> AblateConfig:
         raise ConfigError("seeds=[] is empty; e.g. seeds=[0,1,2]")
     if len(set(cfg.seeds)) != len(cfg.seeds) or any(s < 0 for s in cfg.seeds):
         raise ConfigError(f"seeds={cfg.seeds}: distinct non-negative integers")
-    for key in ("trials", "workers"):
+    for key in ("trials", "workers", "parallel"):
         v = getattr(cfg, key)
         if v is not None and v < 1:
             raise ConfigError(f"{key}={v} must be >= 1")
@@ -421,6 +440,9 @@ class Runner:
     def __init__(self, settings: Settings, log=print) -> None:
         self.s = settings
         self.log = log
+        #: the thread variables every subprocess gets (parallel > 1), and its whole environment (None: inherit)
+        self.threads = thread_env(settings.cfg.parallel)
+        self.env = {**os.environ, **self.threads} if self.threads else None
 
     # ---------------------------------------------------------------- one job
     def train(self, job: Job, launch: str) -> SeedResult:
@@ -452,7 +474,7 @@ class Runner:
         cmd = self.s.fit_command(job)
         log_path = job.run_dir / "ablate_fit.log"
         self.log(f"[ablate] train {job.experiment} seed {job.seed} -> {job.run_dir} (log {log_path.name})")
-        rc, timed_out, wall = run_logged(cmd, log_path, self.s.preset.fit_timeout_s, self.s.cfg.verbose)
+        rc, timed_out, wall = run_logged(cmd, log_path, self.s.preset.fit_timeout_s, self.s.cfg.verbose, env=self.env)
         if timed_out:
             res.train, res.train_reason = "failed", f"timed out after {self.s.preset.fit_timeout_s:.0f}s"
         elif rc != 0:
@@ -462,7 +484,8 @@ class Runner:
         else:
             res.train = "ok"
         status = {"train": res.train, "reason": res.train_reason, "returncode": rc, "wall_s": round(wall, 1),
-                  "command": cmd, "preset": self.s.preset_name, "finished_unix": time.time()}
+                  "command": cmd, "preset": self.s.preset_name, "finished_unix": time.time(),
+                  "parallel": self.s.cfg.parallel, "env": dict(self.threads)}
         atomic_write_text(status_path, json.dumps(status, indent=1))
         msg = "ok" if res.train == "ok" else f"FAILED: {res.train_reason}"
         self.log(f"[ablate] train {job.experiment} seed {job.seed}: {msg} ({wall:.0f}s)")
@@ -492,7 +515,7 @@ class Runner:
         cmd = self.s.eval_command(job)
         log_path = out.parent / f"{out.name}.log"
         self.log(f"[ablate] evaluate {job.experiment} seed {job.seed}: {sim}, {trials} episodes, {self.s.workers} worker(s)")
-        rc, timed_out, wall = run_logged(cmd, log_path, self.s.preset.eval_timeout_s, self.s.cfg.verbose)
+        rc, timed_out, wall = run_logged(cmd, log_path, self.s.preset.eval_timeout_s, self.s.cfg.verbose, env=self.env)
         got = _sim_from_result(_read_json(out / "results.json"), sim, trials) if rc == 0 else None
         if timed_out:
             res.sim, res.sim_reason = "failed", f"timed out after {self.s.preset.eval_timeout_s:.0f}s"
@@ -507,13 +530,21 @@ class Runner:
         if res.sim == "failed" and not self.s.cfg.verbose:
             self.log(tail(log_path, LOG_TAIL_LINES))
 
+    def one(self, job: Job) -> SeedResult:
+        res = self.train(job, self.s.cfg.launch)
+        if res.train == "ok":
+            res.metrics = _metrics(job)
+            self.evaluate(job, res, self.s.cfg.evaluate)
+        return res
+
     def run(self, jobs: Sequence[Job]) -> dict[str, list[SeedResult]]:
+        n = min(self.s.cfg.parallel, len(jobs))
+        if n > 1:
+            self.log(f"[ablate] {len(jobs)} runs, {n} at once, each with "
+                     + (", ".join(f"{k}={v}" for k, v in self.threads.items()) or "the environment's thread settings"))
+        done = [self.one(j) for j in jobs] if n <= 1 else run_parallel(self.one, jobs, n)
         results: dict[str, list[SeedResult]] = {}
-        for job in jobs:
-            res = self.train(job, self.s.cfg.launch)
-            if res.train == "ok":
-                res.metrics = _metrics(job)
-                self.evaluate(job, res, self.s.cfg.evaluate)
+        for job, res in zip(jobs, done):
             results.setdefault(job.experiment, []).append(res)
         return results
 
@@ -560,7 +591,8 @@ def _ablate(cfg: AblateConfig) -> int:
                 action += f" ({stale_reason(settings.stale(j))})"
             print(f"[ablate] {j.experiment} seed {j.seed}: {action} ({j.run_dir})")
             if j in to_launch:
-                print("  " + shlex.join(settings.fit_command(j)))
+                env = thread_env(cfg.parallel)
+                print("  " + "".join(f"{k}={v} " for k, v in env.items()) + shlex.join(settings.fit_command(j)))
             if settings.sim and not settings.preset.eval_in_fit:
                 print("  " + shlex.join(settings.eval_command(j)))
         return 0

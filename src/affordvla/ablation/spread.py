@@ -50,7 +50,7 @@ from affordvla.ablation.kernel_probe import KERNEL_SWITCHES
 from affordvla.errors import ConfigError
 from affordvla.training.resume_check import flatten
 from affordvla.utils.io import atomic_write_text
-from affordvla.utils.proc import run_logged, tail
+from affordvla.utils.proc import run_logged, run_parallel, tail
 from affordvla.utils.stats import wilson_interval
 
 #: kernel path -> the environment switches it sets (every other switch of KERNEL_SWITCHES is unset)
@@ -495,10 +495,7 @@ def _spread(cfg: SpreadConfig) -> int:
             print(f"[spread] {r.kernel} seed {r.seed}: {stale_reason(r.changes)}: retraining")
     try:
         if cfg.parallel > 1 and len(to_launch) > 1:
-            from concurrent.futures import ThreadPoolExecutor
-
-            with ThreadPoolExecutor(cfg.parallel) as pool:  # each run is its own process group
-                list(pool.map(lambda r: train(cfg, r), to_launch))
+            run_parallel(lambda r: train(cfg, r), to_launch, cfg.parallel)  # each run is its own process group
         else:
             for r in to_launch:
                 train(cfg, r)

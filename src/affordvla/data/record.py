@@ -29,13 +29,16 @@ Keys (``key=value``): see :class:`RecordConfig`; ``spec.KEY=VALUE`` sets a field
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import hashlib
 import json
 import math
 import os
 import shutil
 import sys
+import tempfile
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -589,18 +592,48 @@ def ensure_dataset(cfg: RecordConfig | Mapping[str, Any] | Sequence[str] | None 
     elif not isinstance(cfg, RecordConfig):
         cfg = cli.parse_config(RecordConfig, list(cfg))
     r = resolve(cfg)
-    old = read_record_meta(r.out)
-    if old is not None and old.get("fingerprint") == r.fingerprint:
-        log(f"[affordvla] {cfg.task} dataset: reusing {r.out} (fingerprint {r.fingerprint[:12]} matches; "
-            f"{old.get('episodes_kept')} episodes, expert success {100 * (old.get('expert_success', {}).get('rate') or 0):.1f}%)")
-        return r.out
-    if old is not None:
-        log(f"[affordvla] {cfg.task} dataset: regenerating {r.out} (fingerprint {str(old.get('fingerprint'))[:12]} -> "
-            f"{r.fingerprint[:12]}: {describe_mismatch(old, r)})")
-    else:
-        log(f"[affordvla] {cfg.task} dataset: recording {r.out} (none there yet)")
-    r.cfg = dataclasses.replace(cfg, overwrite=True)
-    return record(r, log=log)
+    with recording_lock(r.out, log):
+        old = read_record_meta(r.out)
+        if old is not None and old.get("fingerprint") == r.fingerprint:
+            log(f"[affordvla] {cfg.task} dataset: reusing {r.out} (fingerprint {r.fingerprint[:12]} matches; "
+                f"{old.get('episodes_kept')} episodes, expert success {100 * (old.get('expert_success', {}).get('rate') or 0):.1f}%)")
+            return r.out
+        if old is not None:
+            log(f"[affordvla] {cfg.task} dataset: regenerating {r.out} (fingerprint {str(old.get('fingerprint'))[:12]} -> "
+                f"{r.fingerprint[:12]}: {describe_mismatch(old, r)})")
+        else:
+            log(f"[affordvla] {cfg.task} dataset: recording {r.out} (none there yet)")
+        r.cfg = dataclasses.replace(cfg, overwrite=True)
+        return record(r, log=log)
+
+
+def lock_path(out: Path) -> Path:
+    """The lock file of dataset folder ``out``: in the temp folder, named by a hash of its absolute
+    path (nothing is left beside the dataset; the empty file stays after use)."""
+    digest = hashlib.sha1(str(Path(out).absolute()).encode()).hexdigest()[:16]
+    return Path(tempfile.gettempdir()) / f"affordvla-record-{digest}.lock"
+
+
+@contextmanager
+def recording_lock(out: Path, log: Callable[[str], None]):
+    """Hold the exclusive lock on dataset folder ``out`` (``flock`` on :func:`lock_path`, released when
+    its holder exits, however it exits). Runs started together (``ablate parallel=2``, two sweep agents
+    on one machine) that need the same recording take turns: the first records it, the others wait and
+    then find it recorded with their fingerprint and reuse it, instead of recording it twice into one folder."""
+    path = lock_path(Path(out))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log(f"[affordvla] {out}: another process holds {path} (recording it); waiting for it")
+            t0 = time.perf_counter()
+            fcntl.flock(fh, fcntl.LOCK_EX)
+            log(f"[affordvla] {out}: lock free after {time.perf_counter() - t0:.0f}s")
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 def _record(cfg: RecordConfig) -> int:

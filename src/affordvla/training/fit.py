@@ -182,5 +182,5 @@ def ensure_recorded(cfg: DictConfig, run_dir: Path | None = None) -> None:
     meta_path = Path(root) / "meta" / "affordvla_record.json"
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
     record_phase(run_dir, "record", time.perf_counter() - t0, dataset=str(root),
-                 reused=bool(lines) and "reusing" in lines[0],
+                 reused=any("dataset: reusing" in ln for ln in lines),
                  episodes=meta.get("episodes_kept"), expert_success=(meta.get("expert_success") or {}).get("rate"))

@@ -27,7 +27,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import IO, Mapping, Sequence
+from typing import IO, Any, Callable, Mapping, Sequence
 
 
 # ============================================================================ start
@@ -121,7 +121,8 @@ def run_logged(cmd: Sequence[str], log_path: Path, timeout_s: float | None, echo
     ``PYTHONUNBUFFERED=1`` unless set), its output (stdout and stderr) copied to ``log_path`` (a
     ``$ <command>`` line first; the file is replaced) and, with ``echo``, to the console. Returns
     (returncode, timed_out, wall seconds); after ``timeout_s``, and on any exception (Ctrl-C), the
-    whole group is killed (SIGTERM, SIGKILL after ``grace_s``)."""
+    whole group is killed (SIGTERM, SIGKILL after ``grace_s``), and at interpreter exit while it runs
+    (:func:`kill_at_exit`: a call in a daemon thread is not unwound when the interpreter exits)."""
     env = dict(os.environ if env is None else env)
     env.setdefault("PYTHONUNBUFFERED", "1")
     t0 = time.perf_counter()
@@ -129,6 +130,7 @@ def run_logged(cmd: Sequence[str], log_path: Path, timeout_s: float | None, echo
     with open_log(log_path, "$ " + shlex.join(cmd), append=False) as log:
         proc = subprocess.Popen(list(cmd), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
                                 env=env)
+        kill_at_exit(proc, grace_s)  # also when this process ends without unwinding (a daemon thread's run)
 
         def on_timeout() -> None:
             timed_out.set()
@@ -151,9 +153,43 @@ def run_logged(cmd: Sequence[str], log_path: Path, timeout_s: float | None, echo
             kill_process_group(proc, grace_s)
             raise
         finally:
+            forget_at_exit(proc)
             if timer:
                 timer.cancel()
     return rc, timed_out.is_set(), time.perf_counter() - t0
+
+
+def run_parallel(fn: Callable[[Any], Any], items: Sequence[Any], n: int) -> list[Any]:
+    """``[fn(x) for x in items]`` with ``n`` daemon threads, in the items' order. Daemon threads, so
+    that Ctrl-C ends the process at once (its subprocesses' groups are killed at exit by
+    :func:`run_logged`); the first exception a call raises is raised here."""
+    out: list[Any] = [None] * len(items)
+    errors: list[BaseException] = []
+    lock = threading.Lock()
+    todo = list(enumerate(items))
+
+    def worker() -> None:
+        while True:
+            with lock:
+                if not todo or errors:
+                    return
+                i, item = todo.pop(0)
+            try:
+                out[i] = fn(item)
+            except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
+                with lock:
+                    errors.append(exc)
+                return
+
+    threads = [threading.Thread(target=worker, daemon=True, name=f"ablate-{k}") for k in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        while t.is_alive():
+            t.join(0.5)  # a timed join, so that KeyboardInterrupt reaches this thread
+    if errors:
+        raise errors[0]
+    return out
 
 
 # ============================================================================ logs
