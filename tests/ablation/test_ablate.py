@@ -386,6 +386,33 @@ def test_parallel_runs_train_n_at_once_with_their_share_of_the_threads(tmp_path,
     assert peak[0] == 1 and envs and all(e is None for e in envs)
 
 
+def test_an_interrupted_run_is_resumed_from_its_checkpoint_not_retrained(tmp_path, capsys, monkeypatch):
+    """A run folder with checkpoints/last.ckpt but no metrics.json (stopped by Ctrl-C or SIGTERM)
+    is continued with resume=auto, its folder and old log kept; launch=all trains it from step 0."""
+    calls = _fake_runs(monkeypatch)
+    preset = tmp_path / "p.yaml"
+    preset.write_text("fit: [logger=csv]\nsim: pick_cube\ntrials: 5\nworkers: 1\n")
+    run = tmp_path / "runs" / "pooling" / "ablation_pooling_hard" / "seed0"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "last.ckpt").write_bytes(b"step 2045")
+    (run / "ablate_fit.log").write_text("the interrupted run's log\n")
+    (run / "marker").write_text("kept")
+    argv = ["table=pooling", f"preset={preset}", "seeds=[0]", f"runs_dir={tmp_path / 'runs'}", "rows=[hard]"]
+    assert A.main(argv + ["dry_run=true"]) == 0
+    assert "resume (resume=auto" in capsys.readouterr().out
+    assert A.main(argv) == 0
+    fits = [c for c in calls if c[2] == "affordvla.fit"]
+    assert len(fits) == 1 and fits[0][-1] == "resume=auto"
+    assert (run / "marker").is_file()
+    old_logs = list(run.glob("ablate_fit.*.log"))
+    assert len(old_logs) == 1 and old_logs[0].read_text() == "the interrupted run's log\n"
+    # launch=all: the folder is removed and the run trained from step 0
+    calls.clear()
+    assert A.main(argv + ["launch=all"]) == 0
+    assert [c[-1] for c in calls if c[2] == "affordvla.fit"] != ["resume=auto"] and not (run / "marker").exists()
+    capsys.readouterr()
+
+
 def test_thread_env_divides_the_cores_and_keeps_what_the_caller_set(monkeypatch):
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     monkeypatch.delenv("MKL_NUM_THREADS", raising=False)

@@ -7,7 +7,9 @@ For each row x seed the run folder is ``<runs_dir>/<table>/<experiment>/seed<k>`
 1. a run that finished (``metrics.json`` and ``checkpoints/last.ckpt``) with the config the job
    composes to now is collected (a run trained with another one, e.g. before a recipe changed,
    counts as unfinished: :meth:`Job.config_changes`); otherwise, as ``launch`` allows (``missing``: unfinished runs; ``all``: every run, the old
-   folder removed first; ``never``: none), it is trained in a subprocess::
+   folder removed first; ``never``: none), it is trained in a subprocess (an unfinished run with a
+   ``checkpoints/last.ckpt`` and the same config is resumed from it with ``resume=auto``, its old
+   log kept as ``ablate_fit.<time>.log``)::
 
        python -m affordvla.fit experiment=<experiment> seed=<k> run_dir=<dir> scale=<preset's scale> <preset overrides> <overrides>
 
@@ -467,13 +469,18 @@ class Runner:
             else:
                 res.train_reason = "launch=never" + (" (unfinished run folder)" if job.run_dir.exists() else "")
             return res
-        if job.run_dir.exists():
+        log_path = job.run_dir / "ablate_fit.log"
+        resume = launch == "missing" and self.resumable(job)
+        if resume:  # an interrupted run (Ctrl-C, SIGTERM, a crash after a checkpoint): continue it
+            if log_path.is_file():
+                log_path.rename(job.run_dir / f"ablate_fit.{time.strftime('%Y%m%d-%H%M%S')}.log")
+        elif job.run_dir.exists():
             shutil.rmtree(job.run_dir)
         job.changes = None  # the retrained run has the current config
-        job.run_dir.mkdir(parents=True)
-        cmd = self.s.fit_command(job)
-        log_path = job.run_dir / "ablate_fit.log"
-        self.log(f"[ablate] train {job.experiment} seed {job.seed} -> {job.run_dir} (log {log_path.name})")
+        job.run_dir.mkdir(parents=True, exist_ok=True)
+        cmd = self.s.fit_command(job) + (["resume=auto"] if resume else [])
+        self.log(f"[ablate] {'resume' if resume else 'train'} {job.experiment} seed {job.seed} -> {job.run_dir} "
+                 f"(log {log_path.name})" + (" from its last checkpoint" if resume else ""))
         rc, timed_out, wall = run_logged(cmd, log_path, self.s.preset.fit_timeout_s, self.s.cfg.verbose, env=self.env)
         if timed_out:
             res.train, res.train_reason = "failed", f"timed out after {self.s.preset.fit_timeout_s:.0f}s"
@@ -492,6 +499,18 @@ class Runner:
         if res.train != "ok" and not self.s.cfg.verbose:
             self.log(tail(log_path, LOG_TAIL_LINES))
         return res
+
+    def resumable(self, job: Job) -> bool:
+        """An unfinished run with a checkpoint (``checkpoints/last.ckpt``) whose stored config, if
+        any, is what the job composes to now: fit ``resume=auto`` continues it (and refuses, naming
+        the keys, if the checkpoint's own config differs) instead of it being trained again from step 0."""
+        if job.finished or not (job.run_dir / "checkpoints" / "last.ckpt").exists():
+            return False
+        changes = job.config_changes(self.s.fit_overrides(job))
+        if changes:
+            self.log(f"[ablate] {job.experiment} seed {job.seed}: unfinished run {stale_reason(changes)}: "
+                     "training it again from step 0")
+        return not changes
 
     def evaluate(self, job: Job, res: SeedResult, mode: str) -> None:
         sim, trials = self.s.sim, self.s.trials
@@ -585,14 +604,18 @@ def _ablate(cfg: AblateConfig) -> int:
     jobs = jobs_for(cfg)
     to_launch = [j for j in jobs if cfg.launch == "all" or (cfg.launch == "missing" and not settings.done(j))]
     if cfg.dry_run:
+        runner = Runner(settings)
         for j in jobs:
             action = "train" if j in to_launch else ("collect" if settings.done(j) else "not run (launch=never)")
+            if j in to_launch and cfg.launch == "missing" and runner.resumable(j):
+                action = "resume (resume=auto: from checkpoints/last.ckpt)"
             if settings.stale(j):
                 action += f" ({stale_reason(settings.stale(j))})"
             print(f"[ablate] {j.experiment} seed {j.seed}: {action} ({j.run_dir})")
             if j in to_launch:
                 env = thread_env(cfg.parallel)
-                print("  " + "".join(f"{k}={v} " for k, v in env.items()) + shlex.join(settings.fit_command(j)))
+                extra = ["resume=auto"] if action.startswith("resume") else []
+                print("  " + "".join(f"{k}={v} " for k, v in env.items()) + shlex.join(settings.fit_command(j) + extra))
             if settings.sim and not settings.preset.eval_in_fit:
                 print("  " + shlex.join(settings.eval_command(j)))
         return 0
