@@ -413,6 +413,37 @@ def test_an_interrupted_run_is_resumed_from_its_checkpoint_not_retrained(tmp_pat
     capsys.readouterr()
 
 
+def test_parallel_resumes_compose_one_at_a_time(tmp_path, monkeypatch):
+    """parallel=2 with two interrupted runs: each thread composes its job's config to compare it with
+    the stored one; Hydra allows one composition at a time, so they take turns (_COMPOSE_LOCK)."""
+    calls = _fake_runs(monkeypatch)
+    from affordvla.config import store
+
+    inner, live, peak = store.compose_config, [0], [0]
+
+    def counted(*a, **k):
+        live[0] += 1
+        peak[0] = max(peak[0], live[0])
+        try:
+            time.sleep(0.1)
+            return inner(*a, **k)
+        finally:
+            live[0] -= 1
+
+    monkeypatch.setattr(store, "compose_config", counted)
+    preset = tmp_path / "p.yaml"
+    preset.write_text("fit: [logger=csv]\nsim: pick_cube\ntrials: 5\nworkers: 1\n")
+    for seed in (0, 1):
+        run = tmp_path / "runs" / "pooling" / "ablation_pooling_hard" / f"seed{seed}"
+        (run / "checkpoints").mkdir(parents=True)
+        (run / "checkpoints" / "last.ckpt").write_bytes(b"x")
+        (run / "config.yaml").write_text("{}\n")  # a config of another version: no key to compare
+    assert A.main(["table=pooling", f"preset={preset}", "seeds=[0,1]", f"runs_dir={tmp_path / 'runs'}",
+                   "rows=[hard]", "parallel=2"]) == 0
+    assert [c[-1] for c in calls if c[2] == "affordvla.fit"] == ["resume=auto"] * 2
+    assert peak[0] == 1
+
+
 def test_thread_env_divides_the_cores_and_keeps_what_the_caller_set(monkeypatch):
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     monkeypatch.delenv("MKL_NUM_THREADS", raising=False)

@@ -50,6 +50,7 @@ import os
 import shlex
 import shutil
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -66,6 +67,8 @@ from affordvla.utils.io import atomic_write_text
 from affordvla.utils.proc import run_logged, run_parallel, tail
 
 LAUNCH = ("missing", "never", "all")
+#: held while a config is composed: Hydra's global state allows one composition at a time
+_COMPOSE_LOCK = threading.Lock()
 EVALUATE = ("missing", "never", "all")
 #: lines of a failed run's log printed (without verbose=true)
 LOG_TAIL_LINES = 15
@@ -266,7 +269,8 @@ class Job:
         # lazy: config.store imports Hydra (+80 ms), which `ablate --help` and a bad key answer without
         from affordvla.config.store import compose_config
 
-        now = OmegaConf.to_container(compose_config(list(overrides)), resolve=True)
+        with _COMPOSE_LOCK:  # Hydra's global state: one composition at a time (parallel=N runs in threads)
+            now = OmegaConf.to_container(compose_config(list(overrides)), resolve=True)
         trained = OmegaConf.to_container(OmegaConf.load(stored_path), resolve=True)
         return [f"{k}: {short_repr(was, 60)} -> {short_repr(new, 60)}" for k, was, new in changed_values(trained, now)
                 if not covered(k, SAME_RUN_KEYS)]
