@@ -77,8 +77,10 @@ PLAN_S = {"environment": 10, "latency": 170, "training": 105, "gpu_tests": 90, "
 #: installing the bundle into a temporary target and starting the interpreter (gpu_check.sh)
 SETUP_S = 25
 PLANNED_TOTAL_S = SETUP_S + sum(PLAN_S.values())
-#: the smoke mode's plan on 2 CPU cores (the rehearsal's budget; measured there, see benchmarks/README.md)
-SMOKE_PLAN_S = {"environment": 15, "latency": 170, "training": 40, "gpu_tests": 40, "serving": 60}
+#: the smoke mode's plan on 2 CPU cores (the rehearsal's budget; measured there, see benchmarks/README.md).
+#: latency 170 -> 240 s and training 40 -> 60 s on 2026-12-22: this machine ran ~2x slower for hours, and
+#: the latency section needed ~185 s (its second compiled variant did not fit in 170 s)
+SMOKE_PLAN_S = {"environment": 15, "latency": 240, "training": 60, "gpu_tests": 40, "serving": 60}
 #: modules each section needs beyond torch / transformers / lightning (on the lent machine): from the
 #: .gpu-wheels bundle. A missing one skips the section with this message instead of crashing it.
 NEEDS = {"latency": ("hydra", "omegaconf"), "training": ("hydra", "omegaconf"),
